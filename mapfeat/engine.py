@@ -1,0 +1,128 @@
+"""Run one pure per-drive function over many drives.
+
+A *task* is a module-level function ``task(state, drive_id) -> dict`` that does the work
+for one drive and returns its manifest row (at least ``drive_id`` and ``status``:
+``"ok"``, ``"skipped"`` or ``"error"``). ``state`` is built once per worker process by
+``make_state()`` (for example, loading the road graph), so heavy inputs are not reloaded
+per drive. An exception inside a task becomes an ``"error"`` row with a one-line reason;
+it never stops the other drives.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+from collections.abc import Callable, Sequence
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from typing import Any
+
+from mapfeat.errors import EngineError
+
+__all__ = ["run_drives", "default_workers"]
+
+# Per-process state of a pool worker, set once by its initializer. This is the worker's
+# own cache, not configuration: configuration travels inside make_state.
+_STATE: dict[str, Any] = {}
+
+
+def default_workers() -> int:
+    return max(1, len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else 1)
+
+
+def _init_worker(make_state: Callable[[], Any]) -> None:
+    _STATE["state"] = make_state()
+
+
+def _call(task: Callable[[Any, str], dict], drive_id: str) -> dict:
+    return _safe(task, _STATE["state"], drive_id)
+
+
+def _safe(task: Callable[[Any, str], dict], state: Any, drive_id: str) -> dict:
+    try:
+        row = task(state, drive_id)
+    except Exception as exc:  # one drive's failure must not stop the batch
+        reason = " ".join(str(exc).split()) or type(exc).__name__
+        return {"drive_id": drive_id, "status": "error", "reason": f"{type(exc).__name__}: {reason}"}
+    row.setdefault("drive_id", drive_id)
+    row.setdefault("status", "ok")
+    return row
+
+
+def run_drives(
+    task: Callable[[Any, str], dict],
+    drive_ids: Sequence[str],
+    make_state: Callable[[], Any],
+    *,
+    workers: int | None = None,
+    engine: str = "local",
+    desc: str = "drives",
+    ray_address: str | None = None,
+) -> list[dict]:
+    """Run ``task`` for every drive and return the rows in ``drive_ids`` order.
+
+    Parameters
+    ----------
+    task
+        Module-level function ``task(state, drive_id) -> dict`` (picklable).
+    drive_ids
+        The drives to process.
+    make_state
+        Picklable zero-argument callable building the per-worker state.
+    workers
+        Process count for ``engine="local"``; default the core count. 1 runs in-process.
+    engine
+        ``"local"`` (process pool) or ``"ray"``.
+    desc
+        Label of the progress bar (stderr).
+    ray_address
+        Ray cluster address; ``None`` starts a local Ray.
+    """
+    from tqdm import tqdm
+
+    drive_ids = list(drive_ids)
+    if not drive_ids:
+        return []
+    if engine == "ray":
+        return _run_ray(task, drive_ids, make_state, desc, ray_address)
+    if engine != "local":
+        raise EngineError(f"unknown engine {engine!r}; use 'local' or 'ray'")
+    workers = default_workers() if workers is None else int(workers)
+    if workers < 1:
+        raise EngineError(f"--workers must be >= 1, got {workers}")
+    bar = tqdm(total=len(drive_ids), desc=desc, unit="drive", file=sys.stderr, leave=False)
+    rows: dict[str, dict] = {}
+    try:
+        if workers == 1 or len(drive_ids) == 1:
+            state = make_state()
+            for d in drive_ids:
+                rows[d] = _safe(task, state, d)
+                bar.update()
+        else:
+            with ProcessPoolExecutor(
+                max_workers=min(workers, len(drive_ids)),
+                initializer=_init_worker,
+                initargs=(make_state,),
+            ) as pool:
+                futures = {pool.submit(_call, task, d): d for d in drive_ids}
+                for fut in as_completed(futures):
+                    d = futures[fut]
+                    try:
+                        rows[d] = fut.result()
+                    except Exception as exc:  # a worker died (e.g. killed): record, go on
+                        rows[d] = {"drive_id": d, "status": "error", "reason": f"worker failed: {exc}"}
+                    bar.update()
+    finally:
+        bar.close()
+    return [rows[d] for d in drive_ids]
+
+
+def _run_ray(task, drive_ids, make_state, desc, ray_address):
+    try:
+        import ray  # noqa: F401
+    except ImportError:
+        raise EngineError(
+            "--engine ray needs Ray: install it with `pip install 'mapfeat[ray]'`"
+        ) from None
+    from mapfeat._ray import run_on_ray
+
+    return run_on_ray(task, drive_ids, make_state, desc=desc, address=ray_address)

@@ -1,0 +1,7 @@
+#!/usr/bin/env bash
+# The whole test suite, lint included. Run after scripts/setup.sh.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+.venv/bin/ruff check .
+.venv/bin/ruff format --check .
+.venv/bin/python -m pytest -q -p no:cacheprovider "$@"
