@@ -42,7 +42,11 @@ def _safe(task: Callable[[Any, str], dict], state: Any, drive_id: str) -> dict:
         row = task(state, drive_id)
     except Exception as exc:  # one drive's failure must not stop the batch
         reason = " ".join(str(exc).split()) or type(exc).__name__
-        return {"drive_id": drive_id, "status": "error", "reason": f"{type(exc).__name__}: {reason}"}
+        return {
+            "drive_id": drive_id,
+            "status": "error",
+            "reason": f"{type(exc).__name__}: {reason}",
+        }
     row.setdefault("drive_id", drive_id)
     row.setdefault("status", "ok")
     return row
@@ -109,7 +113,11 @@ def run_drives(
                     try:
                         rows[d] = fut.result()
                     except Exception as exc:  # a worker died (e.g. killed): record, go on
-                        rows[d] = {"drive_id": d, "status": "error", "reason": f"worker failed: {exc}"}
+                        rows[d] = {
+                            "drive_id": d,
+                            "status": "error",
+                            "reason": f"worker failed: {exc}",
+                        }
                     bar.update()
     finally:
         bar.close()

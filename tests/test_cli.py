@@ -9,7 +9,17 @@ import pytest
 
 from mapfeat.cli import VERBS, main
 
-SPEC_VERBS = ["graph", "simulate", "ingest", "match", "extract", "query", "train", "evaluate", "demo"]
+SPEC_VERBS = [
+    "graph",
+    "simulate",
+    "ingest",
+    "match",
+    "extract",
+    "query",
+    "train",
+    "evaluate",
+    "demo",
+]
 
 
 def test_verbs_are_the_spec_verbs():

@@ -1,0 +1,305 @@
+"""Tests of the map matcher (mapfeat.match): hand-built graphs with known answers, bad
+input, the Kubička ground truth, the GraphHopper cases, the store job and the CLI."""
+
+from __future__ import annotations
+
+import math
+import types
+
+import numpy as np
+import pandas as pd
+import pytest
+import shapely
+
+from mapfeat.errors import ConfigError, EmptyGraphError, InputError
+from mapfeat.graph import RoadGraph
+from mapfeat.match import Matcher, MatchConfig, match_trace
+from mapfeat.match.hmm import posteriors, viterbi
+
+LON0, LAT0 = 8.5, 47.4
+R = 6371008.8
+
+
+def lonlat(x, y):
+    """Local metres (east, north) around (LON0, LAT0) to lon/lat degrees."""
+    x = np.asarray(x, dtype=float)
+    y = np.asarray(y, dtype=float)
+    lon = LON0 + np.degrees(x / (R * math.cos(math.radians(LAT0))))
+    lat = LAT0 + np.degrees(y / R)
+    return lon, lat
+
+
+def make_graph(roads):
+    """Graph from ``(edge_id, u, v, [(x, y), ...], oneway)`` rows in local metres.
+
+    Two-way rows get their reverse edge appended by ``from_tables`` (ids after the max).
+    """
+    rows = []
+    for eid, u, v, pts, oneway in roads:
+        lon, lat = lonlat([p[0] for p in pts], [p[1] for p in pts])
+        rows.append(
+            {
+                "edge_id": eid,
+                "u": u,
+                "v": v,
+                "geometry": shapely.LineString(np.column_stack([lon, lat])),
+                "oneway": oneway,
+                "highway": "residential",
+            }
+        )
+    return RoadGraph.from_tables(pd.DataFrame(rows))
+
+
+def make_trace(x, y, t0=0.0, dt=1.0, t=None):
+    lon, lat = lonlat(x, y)
+    t = np.arange(len(lon)) * dt + t0 if t is None else np.asarray(t, dtype=float)
+    ts = pd.to_datetime(np.round(t * 1e6).astype(np.int64), unit="us", utc=True)
+    return pd.DataFrame({"ts": ts, "lat": lat, "lon": lon})
+
+
+def edge_of(graph, u, v):
+    """edge_id of the edge from node id u to node id v."""
+    nid = graph.node_id
+    m = (nid[graph.edge_u] == u) & (nid[graph.edge_v] == v)
+    (i,) = np.flatnonzero(m)
+    return int(graph.edge_id[i])
+
+
+def driven_length(graph, res):
+    """Length driven along the route, from the first matched offset to the last."""
+    m = res.matched.dropna(subset=["edge_id"])
+    idx = graph.edge_index(res.route["edge_id"].to_numpy())
+    first = graph.edge_index([int(m["edge_id"].iloc[0])])[0]
+    last = graph.edge_index([int(m["edge_id"].iloc[-1])])[0]
+    assert idx[0] == first and idx[-1] == last
+    return (
+        graph.edge_len_xy[idx].sum()
+        - m["offset_m"].iloc[0]
+        - (graph.edge_len_xy[last] - m["offset_m"].iloc[-1])
+    )
+
+
+# --------------------------------------------------------------------------- hmm core
+def test_viterbi_matches_brute_force():
+    rng = np.random.default_rng(0)
+    n, k = 5, 3
+    emit = rng.normal(size=(n, k))
+    trans = rng.normal(size=(n - 1, k, k))
+    state, seg = viterbi(emit, trans)
+    best, best_s = None, -np.inf
+    for path in np.ndindex(*(k,) * n):
+        s = emit[np.arange(n), path].sum() + sum(trans[t, path[t], path[t + 1]] for t in range(n - 1))
+        if s > best_s:
+            best, best_s = path, s
+    assert tuple(state) == best
+    assert (seg == 0).all()
+    # forward-backward posterior against brute-force marginals
+    post = posteriors(emit, trans, seg, state)
+    marg = np.zeros((n, k))
+    for path in np.ndindex(*(k,) * n):
+        s = emit[np.arange(n), path].sum() + sum(trans[t, path[t], path[t + 1]] for t in range(n - 1))
+        marg[np.arange(n), path] += np.exp(s)
+    marg /= marg.sum(axis=1, keepdims=True)
+    np.testing.assert_allclose(post, marg[np.arange(n), state], rtol=1e-9)
+
+
+def test_viterbi_breaks_where_no_transition():
+    emit = np.array([[0.0, -1.0], [-1.0, 0.0], [0.0, -5.0], [-5.0, 0.0]])
+    trans = np.zeros((3, 2, 2))
+    trans[1] = -np.inf  # no move from step 1 to step 2
+    state, seg = viterbi(emit, trans)
+    assert seg.tolist() == [0, 0, 1, 1]
+    assert state[2] == 0 and state[3] == 1
+    post = posteriors(emit, trans, seg, state)
+    assert np.all((post >= 0) & (post <= 1))
+
+
+# --------------------------------------------------------------------------- hand-built graphs
+@pytest.fixture(scope="module")
+def straight():
+    # one two-way road 0 -> 1, 1 km east
+    return make_graph([(0, 0, 1, [(0, 0), (1000, 0)], False)])
+
+
+def test_straight_road_noisy_fixes(straight):
+    rng = np.random.default_rng(1)
+    x = np.arange(5, 900, 10.0)
+    y = rng.normal(0, 4.0, len(x))
+    xs = x + rng.normal(0, 4.0, len(x))
+    tr = make_trace(xs, y)
+    res = match_trace(straight, tr)
+    east = edge_of(straight, 0, 1)
+    m = res.matched
+    assert (m["edge_id"] == east).all()
+    assert res.route["edge_id"].tolist() == [east]
+    # offset = the fix's projected position along the road (in the graph's projection)
+    px, py = straight.to_xy(tr["lon"].to_numpy(), tr["lat"].to_numpy())
+    x0, y0 = straight.node_xy[0]
+    np.testing.assert_allclose(m["offset_m"], px - x0, atol=0.05)
+    np.testing.assert_allclose(m["dist_m"], np.abs(py - y0), atol=0.05)
+    assert (m["segment"] == 0).all() and m["segment"].dtype == np.int32
+    assert m["prob"].between(0, 1).all() and m["prob"].median() > 0.9
+    # snap positions lie on the road (y = 0)
+    sx, sy = straight.to_xy(m["snap_lon"].to_numpy(), m["snap_lat"].to_numpy())
+    assert np.abs(sy).max() < 0.5
+
+
+def test_parallel_road_trap():
+    # road A at y=0 and road B at y=30, joined only at their west and east ends
+    g = make_graph(
+        [
+            (0, 0, 1, [(0, 0), (1000, 0)], False),
+            (1, 2, 3, [(0, 30), (1000, 30)], False),
+            (2, 0, 2, [(0, 0), (0, 30)], False),
+            (3, 1, 3, [(1000, 0), (1000, 30)], False),
+        ]
+    )
+    x = np.arange(100, 900, 15.0)
+    y = np.where((x > 400) & (x < 480), 17.0, 3.0)  # a drift towards B for a few fixes
+    res = match_trace(g, make_trace(x, y))
+    a_east = edge_of(g, 0, 1)
+    assert (res.matched["edge_id"] == a_east).all()
+    assert res.route["edge_id"].tolist() == [a_east]
+
+
+def test_oneway_not_driven_backwards():
+    # oneway eastbound at y=0, two-way road at y=25, joined at both ends
+    g = make_graph(
+        [
+            (0, 0, 1, [(0, 0), (800, 0)], True),
+            (1, 2, 3, [(0, 25), (800, 25)], False),
+            (2, 0, 2, [(0, 0), (0, 25)], False),
+            (3, 1, 3, [(800, 0), (800, 25)], False),
+        ]
+    )
+    x = np.arange(700, 100, -12.0)  # driving west, closer to the oneway
+    res = match_trace(g, make_trace(x, np.full(len(x), 10.0)))
+    west_b = edge_of(g, 3, 2)
+    assert (res.matched["edge_id"] == west_b).all()
+    assert edge_of(g, 0, 1) not in set(res.route["edge_id"])
+
+
+def test_oneway_graph_gives_route_along_direction(straight):
+    # eastbound drive: westbound edge never used, route is only the eastbound edge
+    x = np.linspace(50, 950, 60)
+    res = match_trace(straight, make_trace(x, np.full(len(x), -3.0)))
+    assert set(res.route["edge_id"]) == {edge_of(straight, 0, 1)}
+
+
+def test_uturn_mid_edge(straight):
+    # east 100 -> 500 m, then back west to 150 m
+    x = np.concatenate([np.arange(100, 500, 10.0), np.arange(500, 150, -10.0)])
+    rng = np.random.default_rng(3)
+    y = rng.normal(0, 2.0, len(x))
+    res = match_trace(straight, make_trace(x, y))
+    east, west = edge_of(straight, 0, 1), edge_of(straight, 1, 0)
+    assert res.route["edge_id"].tolist() == [east, west]
+    e = res.matched["edge_id"].to_numpy()
+    turn = int(np.argmax(x == 500))
+    assert (e[: turn - 2] == east).all() and (e[turn + 3 :] == west).all()
+    # after the turn the offsets run along the westbound edge (from x=1000)
+    west_off = res.matched["offset_m"].to_numpy()[turn + 3 :]
+    np.testing.assert_allclose(west_off, 1000 - x[turn + 3 :], atol=8.0)
+
+
+def test_backward_jitter_is_not_a_uturn(straight):
+    # the car stands still at x=300 with 3 m jitter for 30 s, then drives on east
+    rng = np.random.default_rng(4)
+    x = np.concatenate([np.arange(100, 300, 10.0), 300 + rng.normal(0, 3, 30), np.arange(310, 600, 10.0)])
+    y = rng.normal(0, 2.0, len(x))
+    res = match_trace(straight, make_trace(x, y), MatchConfig(thin_factor=0))
+    assert res.route["edge_id"].tolist() == [edge_of(straight, 0, 1)]
+
+
+def test_route_includes_edges_between_sparse_fixes():
+    # a chain of 4 short edges; fixes only on the first and last
+    pts = [(0, 0), (100, 0), (200, 0), (300, 0), (400, 0)]
+    g = make_graph([(i, i, i + 1, [pts[i], pts[i + 1]], True) for i in range(4)])
+    res = match_trace(g, make_trace([20.0, 380.0], [2.0, -2.0], dt=30.0))
+    assert res.route["edge_id"].tolist() == [0, 1, 2, 3]
+    assert res.route["seq"].tolist() == [0, 1, 2, 3]
+
+
+def test_break_time_gap_and_unmatched_fix(straight):
+    x = np.arange(100, 400, 10.0)
+    t = np.arange(len(x), dtype=float)
+    t[15:] += 3600  # an hour's gap
+    tr = make_trace(x, np.zeros(len(x)), t=t)
+    lon, lat = lonlat(5000.0, 5000.0)
+    tr.loc[5, ["lon", "lat"]] = [lon, lat]  # one fix far off the road
+    res = match_trace(straight, tr)
+    m = res.matched
+    assert pd.isna(m["edge_id"].iloc[5]) and np.isnan(m["offset_m"].iloc[5])
+    assert m["segment"].iloc[:15].eq(0).all() and m["segment"].iloc[15:].eq(1).all()
+    assert m["edge_id"].drop(index=5).notna().all()  # nothing after the break is dropped
+    assert sorted(res.route["segment"].unique()) == [0, 1]
+
+
+def test_dense_trace_thinned_and_interpolated(straight):
+    x = np.arange(100, 300, 0.8)  # 10 Hz at 8 m/s
+    rng = np.random.default_rng(5)
+    tr = make_trace(x + rng.normal(0, 1.5, len(x)), rng.normal(0, 1.5, len(x)), dt=0.1)
+    res = match_trace(straight, tr)
+    m = res.matched
+    assert res.stats["kept"] < len(x) / 2
+    assert m["edge_id"].notna().all() and (m["edge_id"] == edge_of(straight, 0, 1)).all()
+    assert np.abs(m["offset_m"].to_numpy() - x).max() < 6.0
+
+
+# --------------------------------------------------------------------------- bad input
+def test_bad_input_never_crashes(straight):
+    x = np.arange(100, 400, 10.0)
+    base = make_trace(x, np.zeros(len(x)))
+    # NaN coordinates and NaT times: NULL edge, in place
+    tr = base.copy()
+    tr.loc[3, "lat"] = np.nan
+    tr.loc[7, "ts"] = pd.NaT
+    res = match_trace(straight, tr)
+    assert len(res.matched) == len(tr)
+    assert res.matched["edge_id"].isna().tolist() == [i in (3, 7) for i in range(len(tr))]
+    # a single fix
+    one = match_trace(straight, base.iloc[:1])
+    assert len(one.matched) == 1 and one.route["edge_id"].notna().all()
+    # all fixes at one timestamp: still a path about as long as the track
+    same = base.assign(ts=base["ts"].iloc[0])
+    res = match_trace(straight, same)
+    assert res.matched["edge_id"].notna().all()
+    assert abs(driven_length(straight, res) - 290) < 15
+    # unsorted and duplicate times: same answer, in input order
+    perm = np.random.default_rng(6).permutation(len(base))
+    shuffled = base.iloc[perm].reset_index(drop=True)
+    r1 = match_trace(straight, base)
+    r2 = match_trace(straight, shuffled)
+    np.testing.assert_allclose(r2.matched["offset_m"], r1.matched["offset_m"].to_numpy()[perm])
+    assert (r2.matched["ts"].to_numpy() == shuffled["ts"].to_numpy()).all()
+    dup = pd.concat([base, base.iloc[[10]]], ignore_index=True)
+    assert match_trace(straight, dup).matched["edge_id"].notna().all()
+    # far off the map: every fix unmatched, empty route
+    lon, lat = lonlat(np.full(5, 9000.0), np.full(5, 9000.0))
+    off = pd.DataFrame({"ts": base["ts"].iloc[:5], "lat": lat, "lon": lon})
+    r = match_trace(straight, off)
+    assert r.matched["edge_id"].isna().all() and len(r.route) == 0
+    # empty trace
+    r = match_trace(straight, base.iloc[:0])
+    assert len(r.matched) == 0 and len(r.route) == 0
+    # missing column: a clear error
+    with pytest.raises(InputError, match="lat"):
+        match_trace(straight, base.drop(columns=["lat"]))
+
+
+def test_empty_graph_and_bad_config():
+    with pytest.raises(EmptyGraphError):
+        Matcher(types.SimpleNamespace(edge_u=np.zeros(0, np.int32)))
+    with pytest.raises(ConfigError):
+        MatchConfig(k=0)
+    with pytest.raises(ConfigError):
+        MatchConfig(sigma_z=float("nan"))
+
+
+def test_accuracy_column_sets_radius(straight):
+    x = np.arange(100, 300, 10.0)
+    tr = make_trace(x, np.full(len(x), 40.0))
+    # 40 m off the road: inside the default 50 m radius, outside 3 x 5 m (floor 25 m)
+    assert match_trace(straight, tr).matched["edge_id"].notna().all()
+    res = match_trace(straight, tr.assign(accuracy_m=5.0))
+    assert res.matched["edge_id"].isna().all()
