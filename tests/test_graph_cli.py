@@ -124,7 +124,7 @@ def test_cli_bad_input(tmp_path, capsys, case):
     assert len(lines) == 1, stderr
     assert lines[0].startswith("mapfeat graph: error: ") and needle in lines[0]
     assert not out.exists()
-    assert set(tmp_path.rglob("*")) - before <= {tmp_path / "out"}  # no temp folders left
+    assert set(tmp_path.rglob("*")) == before  # nothing written, no temp folders left
     assert not any(p.name.startswith(".graph.") for p in tmp_path.rglob("*"))
 
 

@@ -101,7 +101,9 @@ def test_way_crossing_itself(tmp_path):
 
 def test_closed_way_alone_is_one_loop(tmp_path):
     nodes = {1: (0, 0), 2: (1, 0), 3: (1, 1)}
-    g = build(tmp_path, nodes, [(5, [1, 2, 3, 1], {"highway": "primary", "junction": "roundabout"})])
+    g = build(
+        tmp_path, nodes, [(5, [1, 2, 3, 1], {"highway": "primary", "junction": "roundabout"})]
+    )
     assert g.n_nodes == 1 and g.n_edges == 1
     assert g.edge_oneway[0] and g.edge_u[0] == g.edge_v[0]
 
@@ -138,9 +140,20 @@ def test_oneway_rules(tmp_path, tags, expected):
 
 def test_roundabout_with_exits(tmp_path):
     # ring 10-11-12-13-10 counter-clockwise, four two-way exits
-    nodes = {10: (0, -1), 11: (1, 0), 12: (0, 1), 13: (-1, 0), 20: (0, -3), 21: (3, 0), 22: (0, 3), 23: (-3, 0)}
+    nodes = {
+        10: (0, -1),
+        11: (1, 0),
+        12: (0, 1),
+        13: (-1, 0),
+        20: (0, -3),
+        21: (3, 0),
+        22: (0, 3),
+        23: (-3, 0),
+    }
     ways = [(1, [10, 11, 12, 13, 10], {"highway": "primary", "junction": "roundabout"})]
-    ways += [(2 + i, [r, o], RES) for i, (r, o) in enumerate([(10, 20), (11, 21), (12, 22), (13, 23)])]
+    ways += [
+        (2 + i, [r, o], RES) for i, (r, o) in enumerate([(10, 20), (11, 21), (12, 22), (13, 23)])
+    ]
     g = build(tmp_path, nodes, ways)
     ring = {(10, 11), (11, 12), (12, 13), (13, 10)}
     es = edge_set(g)
@@ -335,7 +348,14 @@ def test_tiny_town():
     assert sorted(g.node_id[g.node_road_count >= 3].tolist()) == [2, 4, 5, 6, 8, 9, 20, 22, 23, 30]
     names = set(g.edge_name) - {None}
     assert "Werkhof" not in names  # service road
-    assert {"Hauptstrasse", "Kirchweg", "Marktgasse", "Schulweg", "Kreisel", "Schlaufenweg"} <= names
+    assert {
+        "Hauptstrasse",
+        "Kirchweg",
+        "Marktgasse",
+        "Schulweg",
+        "Kreisel",
+        "Schlaufenweg",
+    } <= names
     es = edge_set(g)
     assert (6, 3) not in es and (3, 6) in es  # Schulweg oneway=-1, drawn 9 -> 6 -> 3
     assert (2, 14) in es and (14, 2) not in es  # Marktgasse oneway=yes
