@@ -1,0 +1,211 @@
+"""Accuracy of match + extract against the simulator's truth features (issue 6 targets).
+
+    .venv/bin/python benchmarks/extract_accuracy.py [--seeds 2 5] [--drives 4] [--minutes 10]
+
+For each seed: ``simulate`` (noisy 1 Hz GPS with bias, outages and outliers; CAN),
+``build_graph`` on the town, ``match_trace`` per drive, ``extract_drive`` with CAN, and
+``compare_features`` with ``truth/<drive>/features.parquet``. Run for the default
+``ExtractConfig`` and for variants (``--variant key=value,...``); a variant that changes a
+feature definition (e.g. ``node_pass_m``) re-simulates so that the truth uses the same
+definition. Writes ``benchmarks/results/extract_accuracy.md`` and ``.json``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import functools
+import json
+import shutil
+import sys
+import tempfile
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+# Extraction-only parameters: the truth does not depend on them.
+_EXTRACT_ONLY = {
+    "can_smoothing_s",
+    "can_max_gap_s",
+    "grid_step_s",
+    "free_flow",
+    "fleet_min_samples",
+}
+
+
+def _parse(spec: str) -> dict:
+    out = {}
+    for part in filter(None, spec.split(",")):
+        k, v = part.split("=", 1)
+        out[k] = float(v)
+    return out
+
+
+def _truth_consistent(features: pd.DataFrame, positions: pd.DataFrame) -> pd.Series:
+    """Rows whose truth graph distance advances like the true position (±10 % over 1 s).
+
+    The simulator maps its own along-route distance onto the graph edge by edge; where
+    that mapping is off, the truth features are computed at the wrong place, and such rows
+    say nothing about extraction. (Found: a 1.6x advance on some long rural edges.)
+    """
+    ts = pd.to_datetime(features["ts"], utc=True)
+    pos = positions.assign(ts=pd.to_datetime(positions["ts"], utc=True)).set_index("ts")["s_m"]
+    s_true = pos.reindex(ts).to_numpy()
+    s_graph = features["s_graph_m"].to_numpy()
+    dg = pd.Series(s_graph).diff(10).abs().to_numpy()
+    dt = pd.Series(s_true).diff(10).abs().to_numpy()
+    bad = np.abs(dg - dt) > 0.1 * dt + 0.3
+    # a bad second spoils the rows around it
+    bad = pd.Series(bad).rolling(21, center=True, min_periods=1).max().to_numpy() > 0
+    return pd.Series(~bad, index=features.index)
+
+
+def run_seed(
+    seed: int, drives: int, minutes: float, cfg, workdir: Path
+) -> tuple[pd.DataFrame, pd.DataFrame]:
+    """Simulated drives of one seed: extracted and truth features (with ``drive_id``)."""
+    import mapfeat.extract as E
+    from mapfeat.extract import ExtractConfig, extract_drive
+    from mapfeat.graph import build_graph
+    from mapfeat.io import read_can, read_gps
+    from mapfeat.match import match_trace
+    from mapfeat.simulate import SimConfig, simulate
+
+    out = workdir / f"sim-{seed}"
+    shutil.rmtree(out, ignore_errors=True)
+    orig = E.features_along_route
+    truth_cfg = ExtractConfig(**{k: v for k, v in cfg.to_dict().items() if k not in _EXTRACT_ONLY})
+    # the simulator computes its truth with mapfeat.extract.features_along_route: give it
+    # the same feature definition as the extraction being scored
+    E.features_along_route = functools.partial(orig, config=truth_cfg)
+    try:
+        simulate(
+            out, SimConfig(seed=seed, minutes=minutes, drives=drives, frames=False, progress=False)
+        )
+    finally:
+        E.features_along_route = orig
+    g = build_graph(out / "town.osm")
+    preds, truths = [], []
+    for d in sorted((out / "drives").iterdir()):
+        gps = read_gps(d / "gps.csv").df
+        can = read_can(d / "can.csv").df
+        res = match_trace(g, gps)
+        f = extract_drive(g, res.matched, res.route, can, cfg)
+        f["drive_id"] = f"{seed}-{d.name}"
+        t = pd.read_parquet(out / "truth" / d.name / "features.parquet")
+        t["drive_id"] = f"{seed}-{d.name}"
+        t["truth_ok"] = _truth_consistent(
+            t, pd.read_parquet(out / "truth" / d.name / "positions.parquet")
+        )
+        preds.append(f)
+        truths.append(t)
+    return pd.concat(preds, ignore_index=True), pd.concat(truths, ignore_index=True)
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--seeds", type=int, nargs="+", default=[2, 5])
+    ap.add_argument("--drives", type=int, default=4)
+    ap.add_argument("--minutes", type=float, default=10.0)
+    ap.add_argument(
+        "--variant", action="append", default=[], help="ExtractConfig overrides, key=value,..."
+    )
+    args = ap.parse_args()
+
+    from mapfeat.extract import ExtractConfig
+    from mapfeat.extract.compare import TARGETS, compare_features
+
+    variants = ["", *args.variant]
+    results = {}
+    with tempfile.TemporaryDirectory() as tmp:
+        for spec in variants:
+            cfg = ExtractConfig(**_parse(spec))
+            P, T = [], []
+            for seed in args.seeds:
+                p, t = run_seed(seed, args.drives, args.minutes, cfg, Path(tmp))
+                P.append(p)
+                T.append(t)
+            pred, truth = pd.concat(P, ignore_index=True), pd.concat(T, ignore_index=True)
+            share_ok = float(truth["truth_ok"].mean())
+            truth["ts"] = pd.to_datetime(truth["ts"], utc=True)
+            k = pred.merge(
+                truth[["drive_id", "ts", "edge_id"]], on=["drive_id", "ts"], suffixes=("", "_t")
+            )
+            on_edge = k[k["edge_id"] == k["edge_id_t"]].drop(columns="edge_id_t")
+            base = spec or "default"
+            cases = (
+                (base, pred, truth),
+                (f"{base}, consistent truth", pred, truth[truth["truth_ok"]]),
+                (
+                    f"{base}, consistent truth, matched edge right",
+                    on_edge,
+                    truth[truth["truth_ok"]],
+                ),
+            )
+            for name, pp, tt in cases:
+                res = compare_features(pp, tt.drop(columns=["truth_ok", "s_graph_m"]))
+                res["truth_consistent_share"] = share_ok
+                res["matched_edge_right_share"] = float(len(on_edge) / max(len(k), 1))
+                results[name] = res
+                print(
+                    name, json.dumps({k2: v for k2, v in res.items() if k2 != "pass"}), flush=True
+                )
+
+    out = ROOT / "benchmarks" / "results"
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "extract_accuracy.json").write_text(json.dumps(results, indent=1) + "\n")
+    names = list(results)
+    hours = len(args.seeds) * args.drives * args.minutes / 60
+    md = [
+        "# extract accuracy against the simulator's truth",
+        "",
+        f"`.venv/bin/python benchmarks/extract_accuracy.py --seeds {' '.join(map(str, args.seeds))} "
+        f"--drives {args.drives} --minutes {args.minutes:g}"
+        + "".join(f" --variant {v}" for v in args.variant)
+        + "`",
+        "",
+        f"{len(args.seeds)} seeds × {args.drives} drives × {args.minutes:g} min = {hours:.1f} h of "
+        "simulated driving; noisy 1 Hz GPS (white 2.5 m + Gauss-Markov bias 2 m / 60 s, outages, "
+        "outliers), CAN speed; simulate → build_graph → match_trace → extract_drive (with CAN) → "
+        f"compare with `truth/*/features.parquet` ({results[names[0]]['rows']} grid rows).",
+        "",
+        "| metric | target | " + " | ".join(names) + " |",
+        "|---|---|" + "---|" * len(names),
+    ]
+    for k, (op, bound) in TARGETS.items():
+        cells = []
+        for n in names:
+            v = results[n].get(k, float("nan"))
+            cells.append(f"{v:.4g} {'✓' if results[n]['pass'][k] else '✗'}")
+        md.append(f"| `{k}` | {op} {bound:g} | " + " | ".join(cells) + " |")
+    for k in sorted(results[names[0]]):
+        if k.endswith(("_median_m", "_gross")) or k == "our_road_heading_mae_deg":
+            md.append(f"| `{k}` | | " + " | ".join(f"{results[n][k]:.4g}" for n in names) + " |")
+    md += [
+        "",
+        f"Consistent truth: the rows where the truth's graph distance advances like the true "
+        f"position (±10 % over 1 s; {results[names[0]]['truth_consistent_share']:.1%} of rows). "
+        "Elsewhere the simulator's mapping of its distance onto the graph is off (seen: 1.6x on "
+        "some long rural edges), so the truth features there are computed at the wrong place.",
+        "",
+        f"Matched edge right: only the rows whose estimated position is on the truth's edge "
+        f"({results[names[0]]['matched_edge_right_share']:.1%} of rows). The rest are map-matching "
+        "errors (a wrong turn, a parallel road) and position errors that cross a node (the "
+        "estimate on the next edge), so this column is an optimistic bound, not the target.",
+        "",
+        "`*_gross`: share of rows (truth ≤ 100 m) off by more than 20 m or NULL: the estimated "
+        "position is on the other side of a node than the true one (mostly GPS bias while "
+        "waiting at a light), so the distance jumps to the next node. These rows dominate the "
+        "distance MAE; `node_pass_m` (a node stays current, at distance 0, until the car is "
+        "that far past it) removes most of them.",
+        "",
+    ]
+    (out / "extract_accuracy.md").write_text("\n".join(md))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,89 @@
+"""``mapfeat extract``: the 15 map features on the 0.1 s grid for every matched drive."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+__all__ = ["HELP", "add_arguments", "run"]
+
+HELP = "compute the 15 map features on the 0.1 s grid for every matched drive"
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Register the options of ``mapfeat extract``.
+
+    Parameters
+    ----------
+    parser
+        The verb's sub-parser.
+    """
+    parser.add_argument(
+        "--graph", required=True, metavar="DIR", help="graph folder (mapfeat graph)"
+    )
+    parser.add_argument("--store", required=True, metavar="STORE", help="feature store")
+    parser.add_argument(
+        "--drives",
+        metavar="ID,...",
+        help="comma-separated drive ids (default: every matched drive)",
+    )
+    parser.add_argument("--engine", choices=("local", "ray"), default="local", help="batch engine")
+    parser.add_argument(
+        "--workers", type=int, metavar="N", help="worker processes (default: cores)"
+    )
+    parser.add_argument(
+        "--free-flow",
+        choices=("geometry", "fleet"),
+        default="geometry",
+        help="free-flow speed from road geometry and class, or the median speed of the "
+        "store's other drives per edge (leave-one-out)",
+    )
+    parser.add_argument("--force", action="store_true", help="recompute drives that are current")
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run ``mapfeat extract``.
+
+    Parameters
+    ----------
+    args
+        Parsed arguments.
+
+    Returns
+    -------
+    int
+        0 when every drive is done, 1 when some failed (see the ``errors`` table).
+    """
+    from mapfeat.errors import InputError
+    from mapfeat.extract.config import ExtractConfig
+    from mapfeat.extract.store_job import _check, extract_store
+
+    drives = None
+    if args.drives:
+        drives = [d.strip() for d in args.drives.split(",") if d.strip()]
+        if not drives:
+            raise InputError("--drives: no drive id given")
+    if args.workers is not None and args.workers < 1:
+        raise InputError(f"--workers must be >= 1, got {args.workers}")
+    config = ExtractConfig(free_flow=args.free_flow)
+    rows = extract_store(
+        args.store,
+        args.graph,
+        config,
+        drives=drives,
+        engine=args.engine,
+        workers=args.workers,
+        force=args.force,
+    )
+    _check(rows)
+    counts = {s: sum(r.get("status") == s for r in rows) for s in ("ok", "skipped", "error")}
+    n_rows = sum(int(r.get("rows", 0)) for r in rows)
+    print(
+        f"extract: {counts['ok']} drives done ({n_rows} rows), {counts['skipped']} current, "
+        f"{counts['error']} failed",
+        file=sys.stderr,
+    )
+    for r in rows:
+        if r.get("status") == "error":
+            print(f"extract: drive {r['drive_id']}: {r.get('reason')}", file=sys.stderr)
+    return 1 if counts["error"] else 0

@@ -1,0 +1,194 @@
+"""Features of one drive: matched fixes + route (+ CAN) → the 0.1 s feature grid."""
+
+from __future__ import annotations
+
+import numpy as np
+import pandas as pd
+
+from mapfeat.errors import ExtractError
+from mapfeat.extract.config import OUTPUT_COLUMNS, ExtractConfig
+from mapfeat.extract.features import features_along_route
+from mapfeat.extract.position import fix_positions, grid_positions, grid_times
+from mapfeat.extract.route import build_route
+
+__all__ = ["extract_drive", "empty_features"]
+
+
+def _ts_us(ts: pd.Series | pd.Index, what: str) -> np.ndarray:
+    """Timestamps as int64 microseconds since the epoch (UTC)."""
+    t = pd.to_datetime(ts, utc=True)
+    if getattr(t, "isna", None) is not None and bool(np.asarray(t.isna()).any()):
+        raise ExtractError(f"{what}: missing timestamps")
+    return np.asarray(t.astype("datetime64[us, UTC]").astype("int64"), dtype=np.int64)
+
+
+def empty_features() -> pd.DataFrame:
+    """An empty feature table with the output columns and dtypes.
+
+    Returns
+    -------
+    pandas.DataFrame
+        Zero rows, ``OUTPUT_COLUMNS``.
+    """
+    import pyarrow as pa
+
+    from mapfeat.extract.config import FEATURE_COLUMNS
+
+    out = pd.DataFrame(
+        {
+            "ts": pd.Series([], dtype="datetime64[us, UTC]"),
+            "segment": np.empty(0, np.int32),
+            "s_m": np.empty(0, np.float64),
+            "edge_id": np.empty(0, np.int64),
+        }
+    )
+    for name in FEATURE_COLUMNS:
+        if name == "turn_number":
+            out[name] = np.empty(0, np.int16)
+        elif name == "other_roads_heading_deg":
+            out[name] = pd.arrays.ArrowExtensionArray(pa.array([], type=pa.list_(pa.float32())))
+        else:
+            out[name] = np.empty(0, np.float32)
+    return out
+
+
+def extract_drive(
+    graph,
+    matched: pd.DataFrame,
+    route: pd.DataFrame,
+    can: pd.DataFrame | None = None,
+    config: ExtractConfig = ExtractConfig(),  # noqa: B008 - frozen, immutable default
+    *,
+    edge_free_flow_kmh: np.ndarray | None = None,
+    drive_id: str = "",
+) -> pd.DataFrame:
+    """The feature grid of one drive, per matched segment.
+
+    For every segment of ``route``: its fixes (rows of ``matched`` with that segment and
+    an edge) are placed along the segment's route (:func:`fix_positions`); grid times are
+    the multiples of ``config.grid_step_s`` between the segment's first and last fix;
+    positions there come from :func:`grid_positions` (CAN-shaped where CAN covers the
+    interval); the features from :func:`features_along_route`.
+
+    Parameters
+    ----------
+    graph
+        The road graph the drive was matched on.
+    matched
+        The matcher's fixes: ``ts``, ``edge_id`` (nullable), ``offset_m``, ``segment``.
+    route
+        The matched path: ``segment``, ``seq``, ``edge_id``.
+    can
+        Optional CAN log with ``ts`` and ``speed_kmh``.
+    config
+        Extraction parameters.
+    edge_free_flow_kmh
+        Optional per-edge-index free-flow speeds (the fleet values; NaN where unknown).
+    drive_id
+        Used in error messages.
+
+    Returns
+    -------
+    pandas.DataFrame
+        ``OUTPUT_COLUMNS``: ``ts`` (datetime64[us, UTC]), ``segment`` (int32), ``s_m``
+        (float64, along the segment's route), ``edge_id`` (int64) and the 15 features,
+        sorted by ``ts``.
+
+    Raises
+    ------
+    ExtractError
+        If a column is missing, the route names an edge the graph lacks, or a segment's
+        route is not connected.
+    """
+    where = f"drive {drive_id}" if drive_id else "drive"
+    for name, df, need in (
+        ("matched", matched, ("ts", "edge_id", "offset_m", "segment")),
+        ("route", route, ("segment", "seq", "edge_id")),
+    ):
+        missing = [c for c in need if c not in df.columns]
+        if missing:
+            raise ExtractError(f"{where}: {name} lacks column(s) {', '.join(missing)}")
+    step_us = int(round(config.grid_step_s * 1e6))
+
+    can_t = can_v = None
+    if can is not None and len(can) and "speed_kmh" in can.columns:
+        ct = _ts_us(can["ts"], f"{where}: can")
+        cv = pd.to_numeric(can["speed_kmh"], errors="coerce").to_numpy(np.float64) / 3.6
+        good = np.isfinite(cv)
+        ct, cv = ct[good], cv[good]
+        order = np.argsort(ct, kind="stable")
+        ct, cv = ct[order], cv[order]
+        keep = np.concatenate([[True], np.diff(ct) > 0]) if len(ct) else np.zeros(0, bool)
+        can_t, can_v = ct[keep], cv[keep]
+
+    m_ts = _ts_us(matched["ts"], f"{where}: matched")
+    m_edge = pd.array(matched["edge_id"], dtype="Int64")
+    m_has = ~np.asarray(m_edge.isna())
+    m_edge_id = np.asarray(m_edge.fillna(-1), dtype=np.int64)
+    m_off = pd.to_numeric(matched["offset_m"], errors="coerce").to_numpy(np.float64)
+    m_seg = pd.to_numeric(matched["segment"], errors="coerce").to_numpy()
+
+    r_seg = route["segment"].to_numpy()
+    r_seq = route["seq"].to_numpy()
+    r_eid = pd.array(route["edge_id"], dtype="Int64")
+    if r_eid.isna().any():
+        raise ExtractError(f"{where}: route has a missing edge_id")
+    r_eid = np.asarray(r_eid, dtype=np.int64)
+    r_idx = np.asarray(graph.edge_index(r_eid), dtype=np.int64)
+    if (r_idx < 0).any():
+        bad = r_eid[r_idx < 0][0]
+        raise ExtractError(f"{where}: route edge_id {bad} is not in the graph")
+    m_idx = np.full(len(m_edge_id), -1, np.int64)
+    if m_has.any():
+        m_idx[m_has] = np.asarray(graph.edge_index(m_edge_id[m_has]), dtype=np.int64)
+
+    parts = []
+    for seg in np.unique(r_seg):
+        sel = r_seg == seg
+        edges = r_idx[sel][np.argsort(r_seq[sel], kind="stable")]
+        try:
+            R = build_route(graph, edges)
+        except ExtractError as exc:
+            raise ExtractError(f"{where}: segment {seg}: {exc}") from None
+        fm = (m_seg == seg) & (m_idx >= 0)
+        if not fm.any():
+            continue
+        order = np.argsort(m_ts[fm], kind="stable")
+        t = m_ts[fm][order]
+        s_fix, ok = fix_positions(R, m_idx[fm][order], m_off[fm][order])
+        t, s_fix = t[ok], s_fix[ok]
+        if len(t) == 0:
+            continue
+        # one position per timestamp (the last one)
+        last = np.concatenate([np.diff(t) > 0, [True]])
+        t, s_fix = t[last], s_fix[last]
+        tg = grid_times(int(t[0]), int(t[-1]), step_us)
+        if len(tg) == 0:
+            continue
+        t0 = t[0]
+        sec = (t - t0) / 1e6
+        if can_t is not None and len(can_t) >= 2:
+            sg, _ = grid_positions(
+                sec,
+                s_fix,
+                (tg - t0) / 1e6,
+                (can_t - t0) / 1e6,
+                can_v,
+                config.can_max_gap_s,
+                config.can_smoothing_s,
+            )
+        else:
+            sg, _ = grid_positions(sec, s_fix, (tg - t0) / 1e6)
+        sg = np.clip(sg, 0.0, R.length)  # smoothing may reach past the route's ends
+        feats = features_along_route(
+            graph, edges, sg, config, edge_free_flow_kmh=edge_free_flow_kmh, route=R
+        )
+        feats.insert(0, "s_m", sg)
+        feats.insert(0, "segment", np.full(len(tg), seg, np.int32))
+        feats.insert(0, "ts", pd.to_datetime(tg, unit="us", utc=True).astype("datetime64[us, UTC]"))
+        parts.append(feats)
+    if not parts:
+        return empty_features()
+    out = pd.concat(parts, ignore_index=True)
+    out = out.sort_values("ts", kind="stable", ignore_index=True)
+    return out[list(OUTPUT_COLUMNS)]
