@@ -1,0 +1,378 @@
+"""Readers of drive logs: GPS traces, CAN series and camera frames.
+
+Every reader returns a :class:`~mapfeat.io._clean.ReadResult` ``(df, counts)``: clean
+columns (``ts`` as ``datetime64[us, UTC]``, rows sorted by ``ts``, exact duplicate rows
+dropped) and a dict of what was dropped or repaired. Row-level problems are dropped and
+counted; a file that cannot be read, lacks a required column or keeps no usable row raises
+:class:`~mapfeat.errors.TraceFileError` (GPS) or :class:`~mapfeat.errors.DriveLogError`
+(CAN, frames) naming the file, the row (1-based data row) and the cause.
+
+Timestamp rule: ISO-8601 strings (a string without a UTC offset is UTC and is counted as
+``naive_ts``), epoch seconds (1970..2100; larger values are rejected, not guessed as
+milliseconds), or Parquet timestamps (naive ones are UTC, counted).
+
+Count keys. GPS: ``rows_in``, ``naive_ts``, ``bad_ts``, ``nonfinite_coords``,
+``out_of_range_coords``, ``speed_nulled``, ``heading_nulled``, ``heading_wrapped``,
+``accuracy_nulled``, ``duplicates``, ``unsorted``, ``rows_out`` (GPX also
+``ts_synthesized``). CAN: ``rows_in``, ``naive_ts``, ``bad_ts``, ``nonfinite``,
+``steering_out_of_range``, ``speed_out_of_range``, ``duplicates``, ``unsorted``,
+``rows_out``. Frames: ``rows_in``, ``naive_ts``, ``bad_ts``, ``bad_image``,
+``skipped_files``, ``duplicates``, ``unsorted``, ``rows_out``.
+"""
+
+from __future__ import annotations
+
+import io
+import os
+import re
+import xml.etree.ElementTree as ET
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from mapfeat.errors import DriveLogError, TraceFileError
+from mapfeat.io._clean import ReadResult, finish, first_bad, parse_timestamps, to_float
+
+__all__ = [
+    "read_gps",
+    "read_can",
+    "read_frames",
+    "ReadResult",
+    "GPS_OPTIONAL",
+    "SPEED_RANGE_KMH",
+    "STEERING_RANGE_DEG",
+    "IMAGE_SUFFIXES",
+]
+
+#: Optional GPS columns kept when present.
+GPS_OPTIONAL: tuple[str, ...] = ("speed_kmh", "heading_deg", "accuracy_m")
+#: Sane vehicle speed, km/h (both ends included).
+SPEED_RANGE_KMH: tuple[float, float] = (0.0, 180.0)
+#: Sane steering-wheel angle, degrees (both ends included).
+STEERING_RANGE_DEG: tuple[float, float] = (-720.0, 720.0)
+#: File suffixes of frame images in a ``frames/`` folder.
+IMAGE_SUFFIXES: tuple[str, ...] = (".png", ".jpg", ".jpeg")
+_MAGIC = (b"\x89PNG\r\n\x1a\n", b"\xff\xd8\xff")
+_DEFAULT_CAMERA = "front"
+
+
+# --------------------------------------------------------------------------- tabular files
+def _read_table(path: Path, err: type[Exception]) -> pd.DataFrame:
+    suffix = path.suffix.lower()
+    if not path.is_file():
+        raise err(f"{path}: no such file")
+    try:
+        if suffix == ".parquet":
+            import pyarrow.parquet as pq
+
+            return pq.read_table(path).to_pandas()
+        if suffix in (".csv", ".txt", ".tsv") or path.name.endswith(".csv.gz"):
+            sep = "\t" if suffix == ".tsv" else ","
+            return pd.read_csv(path, sep=sep, skipinitialspace=True, low_memory=False)
+    except pd.errors.EmptyDataError:
+        raise err(f"{path}: empty file") from None
+    except (pd.errors.ParserError, UnicodeDecodeError, ValueError, OSError) as exc:
+        raise err(f"{path}: unreadable: {' '.join(str(exc).split())}") from None
+    except Exception as exc:  # pyarrow errors on corrupt Parquet
+        raise err(
+            f"{path}: unreadable: {' '.join(str(exc).split()) or type(exc).__name__}"
+        ) from None
+    raise err(f"{path}: unsupported file type {suffix!r} (use .csv, .parquet or .gpx)")
+
+
+def _need(df: pd.DataFrame, cols: tuple[str, ...], path: Path, err: type[Exception]) -> None:
+    df.columns = [str(c).strip() for c in df.columns]
+    missing = [c for c in cols if c not in df.columns]
+    if missing:
+        have = ", ".join(map(str, df.columns)) or "none"
+        raise err(f"{path}: missing column(s) {', '.join(missing)} (columns: {have})")
+    if len(df) == 0:
+        raise err(f"{path}: no rows")
+
+
+# ---------------------------------------------------------------------------------- GPS
+def _clean_gps(raw: pd.DataFrame, where: str, extra: dict[str, int] | None = None) -> ReadResult:
+    ts, counts = parse_timestamps(raw["ts"])
+    counts.update(extra or {})
+    lat = to_float(raw["lat"])
+    lon = to_float(raw["lon"])
+    bad_ts = ts.isna().to_numpy()
+    nonfinite = ~(np.isfinite(lat) & np.isfinite(lon))
+    with np.errstate(invalid="ignore"):
+        out_of_range = ~nonfinite & ((np.abs(lat) > 90) | (np.abs(lon) > 180))
+    df = pd.DataFrame({"ts": ts, "lat": lat, "lon": lon})
+    for col in GPS_OPTIONAL:
+        if col not in raw.columns:
+            continue
+        v = to_float(raw[col])
+        if col == "speed_kmh":
+            lo, hi = SPEED_RANGE_KMH
+            with np.errstate(invalid="ignore"):
+                bad = np.isfinite(v) & ((v < lo) | (v > hi)) | (np.isinf(v))
+            counts["speed_nulled"] = int(bad.sum())
+        elif col == "heading_deg":
+            bad = np.isinf(v)
+            with np.errstate(invalid="ignore"):
+                wrap = np.isfinite(v) & ((v < 0) | (v >= 360))
+            counts["heading_nulled"] = int(bad.sum())
+            counts["heading_wrapped"] = int(wrap.sum())
+            v = np.where(wrap, np.mod(v, 360.0), v)
+        else:
+            with np.errstate(invalid="ignore"):
+                bad = np.isinf(v) | (np.isfinite(v) & (v < 0))
+            counts["accuracy_nulled"] = int(bad.sum())
+        df[col] = np.where(bad, np.nan, v)
+    reasons = {
+        "bad_ts": bad_ts,
+        "nonfinite_coords": nonfinite,
+        "out_of_range_coords": out_of_range,
+    }
+    drop = bad_ts | nonfinite | out_of_range
+    clean, counts = finish(df, drop, reasons, counts)
+    if clean.empty:
+        cause = first_bad(
+            reasons,
+            {
+                "bad_ts": "unparseable timestamp (use ISO-8601 or epoch seconds)",
+                "nonfinite_coords": "lat/lon missing, NaN or infinite",
+                "out_of_range_coords": "lat/lon out of range [-90, 90] / [-180, 180]",
+            },
+        )
+        raise TraceFileError(f"{where}: no usable GPS fix ({cause})")
+    return ReadResult(clean, counts)
+
+
+def _local(tag: str) -> str:
+    return tag.rsplit("}", 1)[-1]
+
+
+def _read_gpx(path: Path) -> ReadResult:
+    try:
+        data = path.read_bytes()
+    except OSError as exc:
+        raise TraceFileError(f"{path}: cannot read: {exc.strerror or exc}") from None
+    if re.search(rb"<!\s*(DOCTYPE|ENTITY)", data[:65536], flags=re.IGNORECASE):
+        raise TraceFileError(f"{path}: GPX with DOCTYPE/entity declarations is not accepted")
+    lat, lon, times, speed, course = [], [], [], [], []
+    other = 0
+    try:
+        for _event, el in ET.iterparse(io.BytesIO(data), events=("end",)):
+            name = _local(el.tag)
+            if name == "trkpt":
+                lat.append(el.get("lat"))
+                lon.append(el.get("lon"))
+                t = s = c = None
+                for child in el:
+                    cname = _local(child.tag)
+                    if cname == "time":
+                        t = (child.text or "").strip() or None
+                    elif cname == "speed":  # GPX 1.0, m/s
+                        s = child.text
+                    elif cname == "course":  # GPX 1.0, degrees
+                        c = child.text
+                times.append(t)
+                speed.append(s)
+                course.append(c)
+                el.clear()
+            elif name in ("rtept", "wpt"):
+                other += 1
+    except ET.ParseError as exc:
+        raise TraceFileError(f"{path}: not valid GPX/XML: {exc}") from None
+    if not lat:
+        kind = " (only route/way points)" if other else ""
+        raise TraceFileError(f"{path}: GPX holds no track points (<trkpt>){kind}")
+    raw = pd.DataFrame({"ts": pd.Series(times, dtype=object), "lat": lat, "lon": lon})
+    if any(s is not None for s in speed):
+        raw["speed_kmh"] = to_float(pd.Series(speed, dtype=object)) * 3.6
+    if any(c is not None for c in course):
+        raw["heading_deg"] = pd.Series(course, dtype=object)
+    extra = {"ts_synthesized": 0}
+    if all(t is None for t in times):
+        # A GPX without any <time> is still a usable path: 1 s steps from the epoch.
+        raw["ts"] = np.arange(len(raw), dtype="float64")
+        extra["ts_synthesized"] = len(raw)
+    return _clean_gps(raw, str(path), extra)
+
+
+def read_gps(path: str | os.PathLike[str]) -> ReadResult:
+    """Read a GPS trace (CSV, Parquet or GPX) into clean, sorted fixes.
+
+    Parameters
+    ----------
+    path
+        ``.csv`` / ``.parquet`` with ``ts``, ``lat``, ``lon`` and optional ``speed_kmh``,
+        ``heading_deg``, ``accuracy_m``; or ``.gpx`` (track points; a GPX without any
+        ``<time>`` gets 1 s steps from 1970-01-01, counted as ``ts_synthesized``).
+
+    Returns
+    -------
+    ReadResult
+        ``df`` with ``ts`` (``datetime64[us, UTC]``), ``lat``, ``lon`` (float64) and the
+        optional columns present; ``counts`` as in the module docstring.
+
+    Raises
+    ------
+    TraceFileError
+        The file is missing, unreadable, lacks a column, or keeps no usable fix.
+    """
+    p = Path(path)
+    if p.suffix.lower() == ".gpx":
+        return _read_gpx(p)
+    raw = _read_table(p, TraceFileError)
+    _need(raw, ("ts", "lat", "lon"), p, TraceFileError)
+    return _clean_gps(raw, str(p))
+
+
+# ---------------------------------------------------------------------------------- CAN
+def read_can(path: str | os.PathLike[str]) -> ReadResult:
+    """Read a CAN series (CSV or Parquet) of steering angle and speed.
+
+    Parameters
+    ----------
+    path
+        ``.csv`` / ``.parquet`` with ``ts``, ``steering_deg`` (−720..720, left positive)
+        and ``speed_kmh`` (0..180).
+
+    Returns
+    -------
+    ReadResult
+        ``df`` with ``ts``, ``steering_deg``, ``speed_kmh``; rows with a bad timestamp,
+        a NaN/inf value or a value out of range are dropped and counted.
+
+    Raises
+    ------
+    DriveLogError
+        The file is missing, unreadable, lacks a column, or keeps no usable row.
+    """
+    p = Path(path)
+    raw = _read_table(p, DriveLogError)
+    _need(raw, ("ts", "steering_deg", "speed_kmh"), p, DriveLogError)
+    ts, counts = parse_timestamps(raw["ts"])
+    steer = to_float(raw["steering_deg"])
+    speed = to_float(raw["speed_kmh"])
+    bad_ts = ts.isna().to_numpy()
+    nonfinite = ~(np.isfinite(steer) & np.isfinite(speed))
+    with np.errstate(invalid="ignore"):
+        steer_bad = ~nonfinite & ((steer < STEERING_RANGE_DEG[0]) | (steer > STEERING_RANGE_DEG[1]))
+        speed_bad = ~nonfinite & ((speed < SPEED_RANGE_KMH[0]) | (speed > SPEED_RANGE_KMH[1]))
+    reasons = {
+        "bad_ts": bad_ts,
+        "nonfinite": nonfinite,
+        "steering_out_of_range": steer_bad,
+        "speed_out_of_range": speed_bad,
+    }
+    df = pd.DataFrame({"ts": ts, "steering_deg": steer, "speed_kmh": speed})
+    clean, counts = finish(df, bad_ts | nonfinite | steer_bad | speed_bad, reasons, counts)
+    if clean.empty:
+        cause = first_bad(
+            reasons,
+            {
+                "bad_ts": "unparseable timestamp (use ISO-8601 or epoch seconds)",
+                "nonfinite": "steering_deg/speed_kmh missing, NaN or infinite",
+                "steering_out_of_range": "steering_deg out of range [-720, 720]",
+                "speed_out_of_range": "speed_kmh out of range [0, 180]",
+            },
+        )
+        raise DriveLogError(f"{p}: no usable CAN sample ({cause})")
+    return ReadResult(clean, counts)
+
+
+# ------------------------------------------------------------------------------- frames
+def _is_image(data: object) -> bool:
+    return isinstance(data, bytes | bytearray | memoryview) and bytes(data[:8]).startswith(_MAGIC)
+
+
+def _frames_from_dir(p: Path) -> tuple[pd.DataFrame, int]:
+    rows_ts, rows_cam, rows_path, rows_img = [], [], [], []
+    skipped = 0
+    entries = sorted(p.iterdir())
+    for entry in entries:
+        if entry.is_dir() and not entry.name.startswith("."):
+            files = [(entry.name, f) for f in sorted(entry.iterdir())]
+        else:
+            files = [(_DEFAULT_CAMERA, entry)]
+        for camera, f in files:
+            if not f.is_file() or f.name.startswith(".") or f.suffix.lower() not in IMAGE_SUFFIXES:
+                skipped += 1
+                continue
+            try:
+                data = f.read_bytes()
+            except OSError as exc:
+                raise DriveLogError(f"{f}: cannot read: {exc.strerror or exc}") from None
+            rows_ts.append(f.name[: -len(f.suffix)])
+            rows_cam.append(camera)
+            rows_path.append(f.relative_to(p.parent).as_posix())
+            rows_img.append(data)
+    raw = pd.DataFrame(
+        {
+            "ts": pd.Series(rows_ts, dtype=object),
+            "camera": pd.Series(rows_cam, dtype=object),
+            "image": pd.Series(rows_img, dtype=object),
+            "path": pd.Series(rows_path, dtype=object),
+        }
+    )
+    return raw, skipped
+
+
+def read_frames(path: str | os.PathLike[str]) -> ReadResult:
+    """Read camera frames: a ``frames/`` folder or a ``frames.parquet`` file.
+
+    Parameters
+    ----------
+    path
+        A folder of PNG/JPEG images named by timestamp (``<epoch s>.png`` or
+        ``<ISO-8601>.jpg``), directly (camera ``"front"``) or in one sub-folder per camera;
+        or a Parquet file with ``ts``, ``image`` (encoded bytes) and optional ``camera``.
+
+    Returns
+    -------
+    ReadResult
+        ``df`` with ``ts``, ``camera``, ``image`` (bytes) and ``path`` (relative to the
+        drive folder, folders only); rows with a bad timestamp or bytes that are not PNG/JPEG
+        are dropped and counted.
+
+    Raises
+    ------
+    DriveLogError
+        The path is missing or unreadable, lacks a column, or keeps no usable frame.
+    """
+    p = Path(path)
+    skipped = 0
+    if p.is_dir():
+        raw, skipped = _frames_from_dir(p)
+        if raw.empty:
+            raise DriveLogError(f"{p}: no image files (*.png, *.jpg) in the frames folder")
+    else:
+        raw = _read_table(p, DriveLogError)
+        _need(raw, ("ts", "image"), p, DriveLogError)
+        if "camera" not in raw.columns:
+            raw["camera"] = _DEFAULT_CAMERA
+        raw["path"] = None
+    ts, counts = parse_timestamps(raw["ts"])
+    counts["skipped_files"] = skipped
+    bad_ts = ts.isna().to_numpy()
+    images = raw["image"].to_numpy(dtype=object)
+    bad_img = ~np.fromiter((_is_image(b) for b in images), dtype=bool, count=len(images))
+    camera = raw["camera"].astype(object).where(raw["camera"].notna(), _DEFAULT_CAMERA)
+    df = pd.DataFrame(
+        {
+            "ts": ts,
+            "camera": camera.astype(str).to_numpy(dtype=object),
+            "image": [bytes(b) if _is_image(b) else None for b in images],
+            "path": raw["path"].to_numpy(dtype=object),
+        }
+    )
+    reasons = {"bad_ts": bad_ts, "bad_image": bad_img}
+    # exact duplicates are judged on (ts, camera, image bytes)
+    clean, counts = finish(df, bad_ts | bad_img, reasons, counts)
+    if clean.empty:
+        cause = first_bad(
+            reasons,
+            {
+                "bad_ts": "unparseable timestamp in the name/ts (use epoch seconds or ISO-8601)",
+                "bad_image": "not PNG or JPEG bytes",
+            },
+        )
+        raise DriveLogError(f"{p}: no usable frame ({cause})")
+    return ReadResult(clean, counts)

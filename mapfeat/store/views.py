@@ -1,0 +1,279 @@
+"""DuckDB views over the store (SPEC §5): ``open_store(root)``.
+
+Every table is a view over ``read_parquet`` of its partition files, read with
+``hive_partitioning=true``, explicit hive types (``drive_id VARCHAR``, so ``00000042`` stays
+a string) and ``union_by_name=true`` where the files' schemas differ (older files that lack
+a newer nullable column read as NULL). A table without data yet is an empty view with its
+schema's columns and types.
+
+``samples`` is ``features`` ASOF-joined per drive with the latest CAN sample at or before
+``ts`` (``steering_deg``, ``speed_kmh``, ``can_ts``; NULL when that sample is older than
+``can_tolerance_s``, default 0.2 s) and with the latest camera frame at or before ``ts``
+(``frame_ts``; NULL when older than ``frame_tolerance_s``, default 1.0 s). The scenario
+views ``scenario_a|b|c`` filter ``samples`` (SPEC §8).
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+from mapfeat.errors import StoreError
+from mapfeat.store.layout import table_dir, table_glob
+from mapfeat.store.schemas import TABLES, duckdb_type, load_schema
+
+__all__ = [
+    "open_store",
+    "create_views",
+    "samples_sql",
+    "VIEWS",
+    "SCENARIOS",
+    "CAN_TOLERANCE_S",
+    "FRAME_TOLERANCE_S",
+]
+
+#: Default ASOF tolerance of the CAN join in ``samples`` (seconds).
+CAN_TOLERANCE_S = 0.2
+#: Default ASOF tolerance of the frame join in ``samples`` (seconds).
+FRAME_TOLERANCE_S = 1.0
+
+#: Scenario subsets of SPEC §8, as SQL conditions over ``samples``.
+SCENARIOS: dict[str, str] = {
+    "scenario_a": "(dist_traffic_light_m < 40 OR dist_pedestrian_crossing_m < 40)"
+    " AND speed_limit_kmh <= 50",
+    "scenario_b": "curvature_1pm > 0.01 AND speed_limit_kmh = 80"
+    " AND (dist_intersection_m > 100 OR dist_intersection_m IS NULL)",
+    "scenario_c": "dist_intersection_m < 20",
+}
+
+#: Every view ``open_store`` creates.
+VIEWS: tuple[str, ...] = (*TABLES, "samples", *SCENARIOS)
+
+
+def _q(name: str) -> str:
+    return '"' + name.replace('"', '""') + '"'
+
+
+def _lit(text: str) -> str:
+    return "'" + text.replace("'", "''") + "'"
+
+
+def _first_file(root: Path, table: str) -> Path | None:
+    tdir = table_dir(root, table)
+    if not tdir.is_dir():
+        return None
+    pattern = "*/*/part-0.parquet" if table == "errors" else "*/part-0.parquet"
+    return min(tdir.glob(pattern), default=None)
+
+
+def _table_sql(con, root: Path, table: str) -> str:
+    schema = load_schema(table)
+    if _first_file(root, table) is None:
+        cols = ", ".join(f"CAST(NULL AS {duckdb_type(f.type)}) AS {_q(f.name)}" for f in schema)
+        return f"SELECT {cols} WHERE false"
+    glob = _lit(table_glob(root, table))
+    hive = (
+        "{'stage': VARCHAR, 'drive_id': VARCHAR}" if table == "errors" else "{'drive_id': VARCHAR}"
+    )
+    # One pass over the footers (cached for the connection): do all files share a schema?
+    # Then each bind of the view reads one footer (union_by_name binds read them all, at
+    # every query that uses the view).
+    schemas = con.execute(
+        f"""SELECT s, min(file_name) FROM (
+                SELECT file_name, list(name || ':' || coalesce(type, '') ORDER BY name) AS s
+                FROM parquet_schema({glob}) GROUP BY file_name)
+            GROUP BY s"""
+    ).fetchall()
+    union = "true" if len(schemas) > 1 else "false"
+    src = (
+        f"read_parquet({glob}, hive_partitioning = true, hive_types = {hive}, "
+        f"union_by_name = {union})"
+    )
+    present = [r[0] for r in con.execute(f"DESCRIBE SELECT * FROM {src}").fetchall()]
+    if set(schema.names) <= set(present):
+        return f"SELECT * FROM {src}"
+    cols = []
+    for f in schema:
+        if f.name in present:
+            cols.append(_q(f.name))
+        else:  # no file has this column yet
+            cols.append(f"CAST(NULL AS {duckdb_type(f.type)}) AS {_q(f.name)}")
+    known = {f.name for f in schema}
+    cols += [_q(c) for c in present if c not in known]  # newer nullable columns
+    return f"SELECT {', '.join(cols)} FROM {src}"
+
+
+def create_views(
+    con,
+    root: str | os.PathLike[str],
+    *,
+    can_tolerance_s: float = CAN_TOLERANCE_S,
+    frame_tolerance_s: float = FRAME_TOLERANCE_S,
+) -> None:
+    """(Re)create every view of the store ``root`` on the DuckDB connection ``con``.
+
+    Parameters
+    ----------
+    con
+        A ``duckdb.DuckDBPyConnection``.
+    root
+        Store directory.
+    can_tolerance_s
+        Oldest CAN sample (seconds before ``ts``) that ``samples`` still joins.
+    frame_tolerance_s
+        Oldest frame (seconds before ``ts``) that ``samples`` still joins.
+    """
+    root = Path(root).resolve()
+    for table in TABLES:
+        con.execute(f"CREATE OR REPLACE VIEW {table} AS {_table_sql(con, root, table)}")
+    can_us = max(1, int(round(float(can_tolerance_s) * 1e6)))
+    frame_us = max(1, int(round(float(frame_tolerance_s) * 1e6)))
+    have = {
+        "with_can": _first_file(root, "can") is not None,
+        "with_frames": _first_file(root, "frames") is not None,
+    }
+    con.execute(f"CREATE OR REPLACE VIEW samples AS {samples_sql(None, can_us, frame_us, **have)}")
+    for name, cond in SCENARIOS.items():
+        sql = samples_sql(cond, can_us, frame_us, **have)
+        con.execute(f"CREATE OR REPLACE VIEW {name} AS {sql}")
+
+
+def samples_sql(
+    cond: str | None,
+    can_us: int,
+    frame_us: int,
+    *,
+    with_can: bool = True,
+    with_frames: bool = True,
+) -> str:
+    """SQL of ``samples`` (``cond`` None) or of ``samples`` restricted to ``cond``.
+
+    The ASOF joins are computed in a sub-query grouped by ``(drive_id, ts)`` and LEFT
+    joined back, so a query that uses no CAN/frame column (``count(*)``) needs only the
+    ``features`` scan: DuckDB drops a LEFT join on a unique key whose columns are unused.
+    With a condition, the CAN and frame rows are first cut to the tolerance buckets of the
+    selected steps (a hash semi-join), which keeps the ASOF join small; the result is the
+    same as ``SELECT * FROM samples WHERE cond``: every CAN sample within the tolerance
+    of a selected step lies in its bucket or the one before, and a sample farther away is
+    NULLed by the tolerance test anyway. A table without data (``with_can`` /
+    ``with_frames`` false) is not joined at all: its columns are NULL.
+    """
+    where = f"WHERE {cond}" if cond else ""
+    # Inlined, not a CTE: a CTE (materialised) would stop DuckDB dropping the unused join.
+    g = f"(SELECT drive_id, ts FROM features {where})"
+    if cond:
+        # cut CAN and frames to the tolerance buckets of the selected steps (and the bucket
+        # before each), via a hash semi-join on (drive_id, bucket)
+        can_src = f"""(SELECT c.drive_id, c.ts AS can_ts, c.steering_deg, c.speed_kmh FROM can c
+            SEMI JOIN (SELECT drive_id, unnest([b, b - 1]) AS k
+                       FROM (SELECT drive_id, epoch_us(ts) // {can_us} AS b FROM {g})) kc
+            ON c.drive_id = kc.drive_id AND epoch_us(c.ts) // {can_us} = kc.k)"""
+        frame_src = f"""(SELECT DISTINCT r.drive_id, r.ts AS frame_ts FROM frames r
+            SEMI JOIN (SELECT drive_id, unnest([b, b - 1]) AS k
+                       FROM (SELECT drive_id, epoch_us(ts) // {frame_us} AS b FROM {g})) kf
+            ON r.drive_id = kf.drive_id AND epoch_us(r.ts) // {frame_us} = kf.k)"""
+    else:
+        can_src = "(SELECT drive_id, ts AS can_ts, steering_deg, speed_kmh FROM can)"
+        frame_src = "(SELECT DISTINCT drive_id, ts AS frame_ts FROM frames)"
+    can_ok = f"epoch_us(g.ts) - epoch_us(c.can_ts) <= {can_us}"
+    frame_ok = f"epoch_us(g.ts) - epoch_us(r.frame_ts) <= {frame_us}"
+    null_ts = "CAST(NULL AS TIMESTAMP WITH TIME ZONE)"
+    if not with_can and not with_frames:
+        return f"""
+        SELECT *, CAST(NULL AS DOUBLE) AS steering_deg, CAST(NULL AS DOUBLE) AS speed_kmh,
+               {null_ts} AS can_ts, {null_ts} AS frame_ts
+        FROM features {where}
+    """
+    joins = []
+    if with_can:
+        cols = f"""any_value(CASE WHEN {can_ok} THEN c.steering_deg END) AS steering_deg,
+                   any_value(CASE WHEN {can_ok} THEN c.speed_kmh END) AS speed_kmh,
+                   any_value(CASE WHEN {can_ok} THEN c.can_ts END) AS can_ts,"""
+        joins.append(f"ASOF LEFT JOIN {can_src} c ON g.drive_id = c.drive_id AND g.ts >= c.can_ts")
+    else:
+        cols = f"""CAST(NULL AS DOUBLE) AS steering_deg, CAST(NULL AS DOUBLE) AS speed_kmh,
+                   {null_ts} AS can_ts,"""
+    if with_frames:
+        cols += f"""
+                   any_value(CASE WHEN {frame_ok} THEN r.frame_ts END) AS frame_ts"""
+        joins.append(
+            f"ASOF LEFT JOIN {frame_src} r ON g.drive_id = r.drive_id AND g.ts >= r.frame_ts"
+        )
+    else:
+        cols += f"\n                   {null_ts} AS frame_ts"
+    join_sql = "\n            ".join(joins)
+    return f"""
+        SELECT f.*, a.steering_deg, a.speed_kmh, a.can_ts, a.frame_ts
+        FROM (SELECT * FROM features {where}) f
+        LEFT JOIN (
+            SELECT g.drive_id, g.ts,
+                   {cols}
+            FROM {g} g
+            {join_sql}
+            GROUP BY g.drive_id, g.ts
+        ) a ON f.drive_id = a.drive_id AND f.ts = a.ts
+    """
+
+
+def open_store(
+    root: str | os.PathLike[str],
+    *,
+    sandbox: bool = False,
+    can_tolerance_s: float = CAN_TOLERANCE_S,
+    frame_tolerance_s: float = FRAME_TOLERANCE_S,
+    threads: int | None = None,
+    temp_directory: str | os.PathLike[str] | None = None,
+):
+    """Open an in-memory DuckDB connection with the store's views.
+
+    Parameters
+    ----------
+    root
+        Store directory (it may be empty or not exist yet: every view is then empty).
+    sandbox
+        Restrict the connection's file access to the store directory and lock its
+        configuration (what ``mapfeat query`` uses for user SQL).
+    can_tolerance_s, frame_tolerance_s
+        ASOF tolerances of ``samples`` (seconds).
+    threads
+        DuckDB worker threads; DuckDB's default (all cores) when ``None``.
+    temp_directory
+        With ``sandbox``, the only other folder DuckDB may use (to spill big joins).
+
+    Returns
+    -------
+    duckdb.DuckDBPyConnection
+        Connection with the views ``gps``, ``can``, ``frames``, ``matched``, ``route``,
+        ``features``, ``errors``, ``samples``, ``scenario_a``, ``scenario_b``,
+        ``scenario_c``; session time zone UTC.
+    """
+    import duckdb
+
+    rootp = Path(root)
+    if rootp.exists() and not rootp.is_dir():
+        raise StoreError(f"{rootp}: store path is not a directory")
+    con = duckdb.connect(":memory:")
+    try:
+        con.execute("SET TimeZone = 'UTC'")
+        # read each footer once per connection (views bind the same files several times);
+        # DuckDB re-reads a footer whose file changed
+        con.execute("SET parquet_metadata_cache = true")
+        if threads is not None:
+            con.execute(f"SET threads = {int(threads)}")
+        create_views(
+            con, rootp, can_tolerance_s=can_tolerance_s, frame_tolerance_s=frame_tolerance_s
+        )
+        if sandbox:
+            allowed = str(rootp.resolve()).rstrip("/") + "/"
+            dirs = [_lit(allowed)]
+            if temp_directory is not None:  # where DuckDB may spill big joins
+                spill = str(Path(temp_directory).resolve())
+                con.execute(f"SET temp_directory = {_lit(spill)}")
+                dirs.append(_lit(spill.rstrip("/") + "/"))
+            con.execute(f"SET allowed_directories = [{', '.join(dirs)}]")
+            con.execute("SET enable_external_access = false")
+            con.execute("SET lock_configuration = true")
+    except duckdb.Error as exc:
+        con.close()
+        raise StoreError(f"{rootp}: cannot open store views: {str(exc).splitlines()[0]}") from None
+    return con
