@@ -13,7 +13,7 @@ import shapely
 
 from mapfeat.errors import ConfigError, EmptyGraphError, InputError
 from mapfeat.graph import RoadGraph
-from mapfeat.match import Matcher, MatchConfig, match_trace
+from mapfeat.match import MatchConfig, Matcher, match_trace
 from mapfeat.match.hmm import posteriors, viterbi
 
 LON0, LAT0 = 8.5, 47.4
@@ -88,7 +88,9 @@ def test_viterbi_matches_brute_force():
     state, seg = viterbi(emit, trans)
     best, best_s = None, -np.inf
     for path in np.ndindex(*(k,) * n):
-        s = emit[np.arange(n), path].sum() + sum(trans[t, path[t], path[t + 1]] for t in range(n - 1))
+        s = emit[np.arange(n), path].sum() + sum(
+            trans[t, path[t], path[t + 1]] for t in range(n - 1)
+        )
         if s > best_s:
             best, best_s = path, s
     assert tuple(state) == best
@@ -97,7 +99,9 @@ def test_viterbi_matches_brute_force():
     post = posteriors(emit, trans, seg, state)
     marg = np.zeros((n, k))
     for path in np.ndindex(*(k,) * n):
-        s = emit[np.arange(n), path].sum() + sum(trans[t, path[t], path[t + 1]] for t in range(n - 1))
+        s = emit[np.arange(n), path].sum() + sum(
+            trans[t, path[t], path[t + 1]] for t in range(n - 1)
+        )
         marg[np.arange(n), path] += np.exp(s)
     marg /= marg.sum(axis=1, keepdims=True)
     np.testing.assert_allclose(post, marg[np.arange(n), state], rtol=1e-9)
@@ -127,7 +131,7 @@ def test_straight_road_noisy_fixes(straight):
     y = rng.normal(0, 4.0, len(x))
     xs = x + rng.normal(0, 4.0, len(x))
     tr = make_trace(xs, y)
-    res = match_trace(straight, tr)
+    res = match_trace(straight, tr, MatchConfig(thin_factor=0))  # every fix in the HMM
     east = edge_of(straight, 0, 1)
     m = res.matched
     assert (m["edge_id"] == east).all()
@@ -205,7 +209,9 @@ def test_uturn_mid_edge(straight):
 def test_backward_jitter_is_not_a_uturn(straight):
     # the car stands still at x=300 with 3 m jitter for 30 s, then drives on east
     rng = np.random.default_rng(4)
-    x = np.concatenate([np.arange(100, 300, 10.0), 300 + rng.normal(0, 3, 30), np.arange(310, 600, 10.0)])
+    x = np.concatenate(
+        [np.arange(100, 300, 10.0), 300 + rng.normal(0, 3, 30), np.arange(310, 600, 10.0)]
+    )
     y = rng.normal(0, 2.0, len(x))
     res = match_trace(straight, make_trace(x, y), MatchConfig(thin_factor=0))
     assert res.route["edge_id"].tolist() == [edge_of(straight, 0, 1)]
@@ -235,11 +241,12 @@ def test_break_time_gap_and_unmatched_fix(straight):
     assert sorted(res.route["segment"].unique()) == [0, 1]
 
 
-def test_dense_trace_thinned_and_interpolated(straight):
+@pytest.mark.parametrize("centroid", [False, True])
+def test_dense_trace_thinned_and_interpolated(straight, centroid):
     x = np.arange(100, 300, 0.8)  # 10 Hz at 8 m/s
     rng = np.random.default_rng(5)
     tr = make_trace(x + rng.normal(0, 1.5, len(x)), rng.normal(0, 1.5, len(x)), dt=0.1)
-    res = match_trace(straight, tr)
+    res = match_trace(straight, tr, MatchConfig(thin_centroid=centroid))
     m = res.matched
     assert res.stats["kept"] < len(x) / 2
     assert m["edge_id"].notna().all() and (m["edge_id"] == edge_of(straight, 0, 1)).all()
@@ -303,3 +310,214 @@ def test_accuracy_column_sets_radius(straight):
     assert match_trace(straight, tr).matched["edge_id"].notna().all()
     res = match_trace(straight, tr.assign(accuracy_m=5.0))
     assert res.matched["edge_id"].isna().all()
+
+
+# --------------------------------------------------------------------------- real data
+KUBICKA_FLOORS = {
+    # track: floor of the Newson-Krumm correct fraction (tags from tracks.csv)
+    "00000003": 0.98,  # plain
+    "00000006": 0.98,  # gaps, u-turns
+    "00000018": 0.98,  # gaps, loops
+    "00000039": 0.98,  # gaps, u-turns
+    "00000045": 0.98,  # u-turns
+    "00000090": 0.98,  # an hour-long gap, loops, u-turns
+}
+
+
+@pytest.mark.shared
+@pytest.mark.parametrize("name", sorted(KUBICKA_FLOORS))
+def test_kubicka_route_accuracy(shared_data, name):
+    from mapfeat.match.kubicka import kubicka_edges, read_kubicka, route_correct
+
+    track = read_kubicka(shared_data / "kubicka2015-dev" / name)
+    graph = RoadGraph.from_tables(kubicka_edges(track), add_reverse=False)
+    assert (graph.edge_id == np.arange(len(track.arcs))).all()  # arc ids kept
+    res = match_trace(graph, track.trace)
+    assert len(res.matched) == len(track.trace)
+    assert route_correct(track, res.route["edge_id"].to_numpy()) >= KUBICKA_FLOORS[name]
+    t = track.trace["ts"].astype("int64").to_numpy() / 1e6
+    n_gaps = int((np.diff(t) > 3600).sum())
+    assert res.matched["segment"].max() >= n_gaps  # gaps of hours: separate segments
+
+
+@pytest.mark.shared
+def test_kubicka_scorer_known_answers(shared_data):
+    from mapfeat.match.kubicka import read_kubicka, route_correct
+
+    track = read_kubicka(shared_data / "kubicka2015-dev" / "00000018")
+    truth = track.route
+    assert route_correct(track, truth) == 1.0
+    # a back-to-back repeat is one traversal
+    assert route_correct(track, np.repeat(truth, 2)) == 1.0
+    # leaving out one arc costs exactly its share of the length
+    p = track.nodes[track.arcs[truth, 0]]
+    q = track.nodes[track.arcs[truth, 1]]
+    from mapfeat.match.kubicka import haversine_m
+
+    length = haversine_m(p[:, 0], p[:, 1], q[:, 0], q[:, 1])
+    drop = int(np.argmax(length))
+    if (truth == truth[drop]).sum() == 1:
+        got = route_correct(track, np.delete(truth, drop))
+        assert got == pytest.approx(1 - length[drop] / length.sum(), abs=1e-9)
+    assert route_correct(track, []) == 0.0
+
+
+@pytest.mark.shared
+def test_graphhopper_issue70_follows_named_streets(shared_data):
+    from mapfeat.graph import build_graph
+    from mapfeat.io import read_gps
+
+    gh = shared_data / "graphhopper"
+    graph = build_graph(gh / "issue-70.osm.gz")
+    df, _ = read_gps(gh / "issue-70.gpx")
+    res = match_trace(graph, df)
+    names = graph.edge_name[graph.edge_index(res.route["edge_id"].to_numpy())]
+    seq = [n for i, n in enumerate(names) if n is not None and (i == 0 or n != names[i - 1])]
+    want = ["Милана Видака", "Бранка Радичевића", "Здравка Челара"]
+    pos = [seq.index(w) for w in want]
+    assert pos == sorted(pos)
+    assert res.matched["edge_id"].notna().all() and (res.matched["segment"] == 0).all()
+
+
+@pytest.mark.shared
+def test_graphhopper_issue13_same_timestamp(shared_data):
+    from mapfeat.graph import build_graph
+    from mapfeat.io import read_gps
+
+    gh = shared_data / "graphhopper"
+    graph = build_graph(gh / "map-issue13.osm.gz")
+    df, _ = read_gps(gh / "issue-13.gpx")
+    assert df["ts"].nunique() == 1
+    res = match_trace(graph, df)
+    x, y = graph.to_xy(df["lon"].to_numpy(), df["lat"].to_numpy())
+    track_len = np.hypot(np.diff(x), np.diff(y)).sum()
+    assert abs(driven_length(graph, res) - track_len) < 0.15 * track_len
+    # issue-127: two identical fixes
+    df, _ = read_gps(gh / "issue-127.gpx")
+    res = match_trace(graph, df)
+    assert len(res.matched) == 2
+
+
+# --------------------------------------------------------------------------- store job and CLI
+@pytest.fixture()
+def graph_dir(tmp_path, straight):
+    return straight.save(tmp_path / "graph")
+
+
+def test_match_store_idempotent_and_records_failures(tmp_path, graph_dir, straight):
+    from mapfeat.match import match_store
+    from mapfeat.store import Store
+
+    store = Store(tmp_path / "store")
+    x = np.arange(100, 600, 10.0)
+    for d in ("00000042", "b"):
+        store.write("gps", d, make_trace(x, np.full(len(x), 2.0)), {"fingerprint": f"gps-{d}"})
+    # corrupt drive b's partition: reading it fails
+    store.path("gps", "b").write_bytes(b"not parquet")
+    rows = match_store(store.root, graph_dir, workers=1)
+    status = {r["drive_id"]: r["status"] for r in rows}
+    assert status == {"00000042": "ok", "b": "error"}
+    errs = store.errors("match")
+    assert errs["drive_id"].tolist() == ["b"]
+    m = store.read("matched", "00000042")
+    assert m["drive_id"].iloc[0] == "00000042" and len(m) == len(x)
+    assert (m["edge_id"] == edge_of(straight, 0, 1)).all()
+    r = store.read("route", "00000042")
+    assert r["edge_id"].tolist() == [edge_of(straight, 0, 1)]
+    again = match_store(store.root, graph_dir, drives=["00000042"], workers=1)
+    assert again[0]["status"] == "skipped"
+    forced = match_store(store.root, graph_dir, drives=["00000042"], workers=1, force=True)
+    assert forced[0]["status"] == "ok"
+    changed = match_store(store.root, graph_dir, MatchConfig(k=4), drives=["00000042"], workers=1)
+    assert changed[0]["status"] == "ok"  # a new configuration re-matches
+    with pytest.raises(InputError, match="nope"):
+        match_store(store.root, graph_dir, drives=["nope"], workers=1)
+
+
+def test_cli_single_trace(tmp_path, graph_dir, straight, capsys):
+    from mapfeat.cli import main
+
+    x = np.arange(100, 600, 10.0)
+    tr = make_trace(x, np.full(len(x), -2.0))
+    csv = tmp_path / "trace.csv"
+    tr.assign(ts=tr["ts"].astype("int64") / 1e6).to_csv(csv, index=False)
+    out = tmp_path / "out"
+    assert main(["match", "--graph", str(graph_dir), "--gps", str(csv), "--out", str(out)]) == 0
+    m = pd.read_parquet(out / "matched.parquet")
+    r = pd.read_parquet(out / "route.parquet")
+    assert len(m) == len(x) and (m["edge_id"] == edge_of(straight, 0, 1)).all()
+    assert r["edge_id"].tolist() == [edge_of(straight, 0, 1)]
+    assert m["drive_id"].iloc[0] == "trace"
+    # bad input: one line, exit 2, no output left behind
+    bad = tmp_path / "bad.csv"
+    bad.write_text("ts,lat\n1,2\n")
+    out2 = tmp_path / "out2"
+    rc = main(["match", "--graph", str(graph_dir), "--gps", str(bad), "--out", str(out2)])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2 and err[-1].startswith("mapfeat match: error:") and "bad.csv" in err[-1]
+    assert not out2.exists()
+    assert not [p for p in tmp_path.iterdir() if p.name.startswith(".out2")]
+    rc = main(
+        ["match", "--graph", str(tmp_path / "nograph"), "--gps", str(csv), "--out", str(out2)]
+    )
+    assert rc == 2 and not out2.exists()
+
+
+def test_kubicka_scorer_hand_built():
+    from mapfeat.match.kubicka import KubickaTrack, route_correct
+
+    nodes = np.array([[0.0, 0.0], [0.0, 0.001], [0.0, 0.001], [0.0, 0.002], [0.001, 0.002]])
+    arcs = np.array([[0, 1], [0, 2], [1, 3], [3, 4]])  # arc 1 repeats arc 0's endpoints
+    tr = KubickaTrack("t", nodes, arcs, pd.DataFrame(), np.array([0, 2]))
+    assert route_correct(tr, [0, 2]) == 1.0
+    assert route_correct(tr, [1, 2]) == 1.0  # identical endpoints: one arc
+    assert route_correct(tr, [0, 0, 2]) == 1.0  # back-to-back repeat: one traversal
+    assert route_correct(tr, [0]) == pytest.approx(0.5)  # d- = half the length
+    assert route_correct(tr, [0, 2, 0]) == pytest.approx(0.5)  # a second traversal: d+
+    extra = route_correct(tr, [0, 2, 3])
+    d03 = 0.001 * math.cos(math.radians(0.002)) * math.pi / 180 * 6371008.8
+    d = 0.001 * math.pi / 180 * 6371008.8
+    assert extra == pytest.approx(1 - d03 / (2 * d), rel=1e-6)
+
+
+@pytest.mark.slow
+def test_simulated_drive_accuracy_and_calibration(tmp_path):
+    from mapfeat.graph import build_graph
+    from mapfeat.io import read_gps
+    from mapfeat.match.simeval import score_simulated_drive
+    from mapfeat.simulate import SimConfig, simulate
+
+    simulate(tmp_path, SimConfig(minutes=4, drives=1, frames=False, seed=3))
+    graph = build_graph(tmp_path / "town.osm")
+    (drive,) = sorted(p.name for p in (tmp_path / "drives").iterdir())
+    df, _ = read_gps(tmp_path / "drives" / drive / "gps.csv")
+    res = match_trace(graph, df)
+    sc = score_simulated_drive(graph, res, tmp_path, drive)
+    known = sc[sc["true_edge"] >= 0]
+    assert len(known) > 0.95 * len(sc)
+    assert known["correct"].mean() >= 0.85  # the misses are at junctions (docs/match.md)
+    sure = known[known["matched"] & (known["prob"] >= 0.9)]
+    assert len(sure) > 0.5 * len(known) and sure["correct"].mean() >= 0.9
+
+
+def test_isolated_outlier_does_not_break_the_segment():
+    # main road y=0; a parallel road at y=40 joined to it only 2 km away
+    g = make_graph(
+        [
+            (0, 0, 1, [(0, 0), (2000, 0)], False),
+            (1, 2, 3, [(0, 40), (2000, 40)], False),
+            (2, 1, 3, [(2000, 0), (2000, 40)], False),
+        ]
+    )
+    x = np.arange(100, 600, 10.0)
+    y = np.zeros(len(x))
+    y[20] = 36.0  # one fix jumps next to the other road
+    tr = make_trace(x, y).assign(accuracy_m=5.0)  # radius 25 m: the jump sees only y=40
+    res = match_trace(g, tr)
+    m = res.matched
+    assert (m["segment"] == 0).all()
+    assert (m["edge_id"] == edge_of(g, 0, 1)).all()  # the outlier is placed on the route
+    assert m["dist_m"].iloc[20] > 30
+    assert res.route["edge_id"].tolist() == [edge_of(g, 0, 1)]
+    broken = match_trace(g, tr, MatchConfig(outlier_skip=False))
+    assert broken.matched["segment"].max() == 2

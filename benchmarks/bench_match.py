@@ -1,0 +1,378 @@
+"""Benchmark of the map matcher: accuracy and speed on the shared Kubička tracks, the
+same tracks thinned to one fix every 5/10/30 s, memory on a 20,000+ fix trace, the
+posterior reliability on simulated drives, and leuvenmapmatching on a few tracks for a
+like-for-like speed ratio.
+
+Run from the repository root::
+
+    .venv/bin/python benchmarks/bench_match.py            # everything (~2-4 min)
+    .venv/bin/python benchmarks/bench_match.py --quick    # 8 tracks, no thinning/sim
+
+Writes ``benchmarks/results/match.md`` and ``benchmarks/results/match.json``. Timings
+are wall-clock seconds of ``Matcher.match`` only (graph building excluded), one process,
+one thread; on a shared machine they are noisy, so the figures say so.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import resource
+import sys
+import time
+import tracemalloc
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+DATA = ROOT.parent / "shared" / "data"
+KUB = DATA / "kubicka2015-dev"
+OUT = ROOT / "benchmarks" / "results"
+
+from mapfeat.graph import RoadGraph  # noqa: E402
+from mapfeat.match import MatchConfig, Matcher  # noqa: E402
+from mapfeat.match.kubicka import kubicka_edges, read_kubicka, route_correct  # noqa: E402
+
+
+def _load(name):
+    tr = read_kubicka(KUB / name)
+    g = RoadGraph.from_tables(kubicka_edges(tr), add_reverse=False)
+    return tr, g
+
+
+def _thin(trace: pd.DataFrame, period_s: float) -> pd.DataFrame:
+    t = trace["ts"].astype("int64").to_numpy() / 1e6
+    keep = np.zeros(len(t), dtype=bool)
+    last = -np.inf
+    for i, ti in enumerate(t):
+        if ti - last >= period_s - 1e-6:
+            keep[i] = True
+            last = ti
+    keep[-1] = True
+    return trace[keep].reset_index(drop=True)
+
+
+def bench_kubicka(names, config, periods):
+    rows = []
+    phases = {"candidates_s": 0.0, "routing_s": 0.0, "viterbi_s": 0.0, "output_s": 0.0}
+    for name in names:
+        tr, g = _load(name)
+        matcher = Matcher(g, config)
+        row = {"track": name, "fixes": len(tr.trace)}
+        try:
+            t0 = time.perf_counter()
+            c0 = time.process_time()
+            res = matcher.match(tr.trace)
+            row["cpu_seconds"] = time.process_time() - c0
+            row["seconds"] = time.perf_counter() - t0
+            row["correct"] = route_correct(tr, res.route["edge_id"].to_numpy())
+            row["segments"] = res.stats["segments"]
+            row["unmatched"] = res.stats["unmatched"]
+            for k in phases:
+                phases[k] += res.stats[k]
+        except Exception as exc:  # a failure is a result too
+            row["error"] = f"{type(exc).__name__}: {exc}"
+            row["correct"] = 0.0
+        for p in periods:
+            thin = _thin(tr.trace, p)
+            try:
+                r = matcher.match(thin)
+                row[f"correct_{p}s"] = route_correct(tr, r.route["edge_id"].to_numpy())
+            except Exception as exc:
+                row[f"correct_{p}s"] = 0.0
+                row[f"error_{p}s"] = f"{type(exc).__name__}: {exc}"
+        rows.append(row)
+        print(
+            f"  {name}: {row['fixes']:6d} fixes  correct {row['correct']:.4f}  "
+            + "  ".join(f"{p}s {row[f'correct_{p}s']:.3f}" for p in periods)
+            + (f"  {row['fixes'] / row['seconds']:,.0f} pts/s" if "seconds" in row else ""),
+            flush=True,
+        )
+    return pd.DataFrame(rows), phases
+
+
+def bench_memory(config):
+    """Peak traced memory of matching a 20,000+ fix trace (track 00000054, 19,313 fixes,
+    followed by the start of 00000084's trace shifted in time is not on the same map, so
+    use 54 repeated: the second copy one day later)."""
+    tr, g = _load("00000054")
+    t2 = tr.trace.copy()
+    t2["ts"] = t2["ts"] + pd.Timedelta(days=1)
+    big = pd.concat([tr.trace, t2.iloc[:1000]], ignore_index=True)
+    matcher = Matcher(g, config)
+    tracemalloc.start()
+    t0 = time.perf_counter()
+    res = matcher.match(big)
+    sec = time.perf_counter() - t0
+    _, peak = tracemalloc.get_traced_memory()
+    tracemalloc.stop()
+    return {
+        "fixes": len(big),
+        "peak_traced_mb": peak / 2**20,
+        "seconds_traced": sec,
+        "segments": res.stats["segments"],
+    }
+
+
+def bench_simulated(hz_list=(1.0, 10.0), minutes=8.0, config=None):
+    import tempfile
+
+    from mapfeat.graph import build_graph
+    from mapfeat.io import read_gps
+    from mapfeat.match.simeval import reliability, score_simulated_drive
+    from mapfeat.simulate import SimConfig, simulate
+
+    out = {}
+    for hz in hz_list:
+        with tempfile.TemporaryDirectory() as tmp:
+            simulate(tmp, SimConfig(minutes=minutes, drives=3, frames=False, seed=7, gps_hz=hz))
+            g = build_graph(Path(tmp) / "town.osm")
+            m = Matcher(g, config or MatchConfig())
+            scores = []
+            for d in sorted(os.listdir(Path(tmp) / "drives")):
+                df, _ = read_gps(Path(tmp) / "drives" / d / "gps.csv")
+                res = m.match(df)
+                scores.append(score_simulated_drive(g, res, tmp, d))
+            sc = pd.concat(scores, ignore_index=True)
+            known = sc[sc["true_edge"] >= 0]
+            mk = known[known["matched"]]
+            out[f"{hz:g}Hz"] = {
+                "fixes": len(sc),
+                "on_true_edge": float(known["correct"].mean()),
+                "matched": float(sc["matched"].mean()),
+                "prob_ge_0.9_share": float((mk["prob"] >= 0.9).mean()),
+                "prob_ge_0.9_correct": float(mk["correct"][mk["prob"] >= 0.9].mean()),
+                "reliability": reliability(mk["prob"], mk["correct"]).to_dict("records"),
+            }
+            print(
+                f"  simulated {hz:g} Hz: on true edge {out[f'{hz:g}Hz']['on_true_edge']:.4f}",
+                flush=True,
+            )
+    return out
+
+
+def bench_leuven(names, max_fixes=200):
+    try:
+        from leuvenmapmatching.map.inmem import InMemMap
+        from leuvenmapmatching.matcher.distance import DistanceMatcher
+    except ImportError:
+        return {"skipped": "leuvenmapmatching not installed (pip install 'mapfeat[bench]')"}
+    import logging
+
+    logging.getLogger("be.kuleuven.cs.dtai.mapmatching").setLevel(logging.ERROR)
+    rows = []
+    for name in names:
+        tr, g = _load(name)
+        trace = tr.trace.iloc[:max_fixes]
+        lat, lon = trace["lat"].to_numpy(), trace["lon"].to_numpy()
+        # crop the map to the trace's box + ~500 m (leuven's in-memory map is brute force)
+        pad = 0.005
+        nodes = tr.nodes
+        inbox = (
+            (nodes[:, 0] > lon.min() - pad)
+            & (nodes[:, 0] < lon.max() + pad)
+            & (nodes[:, 1] > lat.min() - pad)
+            & (nodes[:, 1] < lat.max() + pad)
+        )
+        mp = InMemMap(name, use_latlon=True, use_rtree=False, index_edges=True)
+        for i in np.flatnonzero(inbox):
+            mp.add_node(int(i), (float(nodes[i, 1]), float(nodes[i, 0])))
+        arcs = tr.arcs
+        ok = inbox[arcs[:, 0]] & inbox[arcs[:, 1]]
+        for a, b in arcs[ok]:
+            mp.add_edge(int(a), int(b))
+        lm = DistanceMatcher(
+            mp,
+            max_dist=200,
+            max_dist_init=100,
+            obs_noise=10,
+            obs_noise_ne=20,
+            dist_noise=10,
+            min_prob_norm=1e-6,
+            max_lattice_width=8,
+            non_emitting_states=True,
+        )
+        path = list(zip(lat.tolist(), lon.tolist(), strict=True))
+        t0 = time.perf_counter()
+        states, last = lm.match(path)
+        sec_l = time.perf_counter() - t0
+        done = int(last) + 1  # leuven stops where its lattice dies
+        ours = Matcher(g, MatchConfig())
+        t0 = time.perf_counter()
+        ours.match(trace)
+        sec_o = time.perf_counter() - t0
+        rows.append(
+            {
+                "track": name,
+                "fixes": len(trace),
+                "leuven_matched": done,
+                "leuven_pts_s": done / sec_l,
+                "ours_pts_s": len(trace) / sec_o,
+            }
+        )
+        print(
+            f"  leuven {name}: {done}/{len(trace)} fixes, {done / sec_l:,.0f} pts/s "
+            f"vs ours {len(trace) / sec_o:,.0f}",
+            flush=True,
+        )
+    df = pd.DataFrame(rows)
+    return {"tracks": rows, "ratio_median": float((df["ours_pts_s"] / df["leuven_pts_s"]).median())}
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true", help="8 tracks, no thinning or simulator")
+    args = ap.parse_args(argv)
+    if not KUB.is_dir():
+        print(f"shared data not found at {KUB}", file=sys.stderr)
+        return 2
+    names = sorted(p.name for p in KUB.iterdir() if p.is_dir())
+    periods = () if args.quick else (5, 10, 30)
+    if args.quick:
+        names = names[:8]
+    config = MatchConfig()
+    print(f"Kubička: {len(names)} tracks", flush=True)
+    df, phases = bench_kubicka(names, config, periods)
+    ok = df[df["seconds"].notna()] if "seconds" in df else df.iloc[:0]
+    total_fixes = int(ok["fixes"].sum())
+    total_s = float(ok["seconds"].sum())
+    total_cpu = float(ok["cpu_seconds"].sum())
+    summary = {
+        "tracks": len(df),
+        "failures": int(df.get("error", pd.Series(dtype=object)).notna().sum()),
+        "mean_correct_1hz": float(df["correct"].mean()),
+        "min_correct_1hz": float(df["correct"].min()),
+        "tracks_below_0.985": df.loc[df["correct"] < 0.985, "track"].tolist(),
+        "points_per_s": total_fixes / total_s if total_s else float("nan"),
+        "points_per_cpu_s": total_fixes / total_cpu if total_cpu else float("nan"),
+        "median_track_points_per_s": float((ok["fixes"] / ok["seconds"]).median()),
+        "seconds": total_s,
+        "phase_seconds": phases,
+        "config": config.to_dict(),
+    }
+    for p in periods:
+        summary[f"mean_correct_{p}s"] = float(df[f"correct_{p}s"].mean())
+    summary["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    results = {"summary": summary, "tracks": df.to_dict("records")}
+    if not args.quick:
+        print("memory (20,000+ fixes)", flush=True)
+        results["memory"] = bench_memory(config)
+        print("simulated drives", flush=True)
+        try:
+            results["simulated"] = bench_simulated()
+            cen = bench_simulated(config=MatchConfig(thin_centroid=True))
+            results["simulated"].update({f"{k} thin_centroid": v for k, v in cen.items()})
+        except Exception as exc:
+            results["simulated"] = {"skipped": f"{type(exc).__name__}: {exc}"}
+        print("leuvenmapmatching", flush=True)
+        results["leuven"] = bench_leuven(["00000018", "00000039", "00000045"])
+    results["machine"] = {
+        "python": platform.python_version(),
+        "cpu_count": os.cpu_count(),
+        "loadavg": os.getloadavg(),
+        "note": "shared 2-core machine with other jobs running: timings are noisy",
+    }
+    OUT.mkdir(parents=True, exist_ok=True)
+    (OUT / "match.json").write_text(json.dumps(results, indent=1, default=float))
+    (OUT / "match.md").write_text(_markdown(results, periods))
+    print(_markdown(results, periods))
+    return 0
+
+
+def _markdown(res, periods) -> str:
+    s = res["summary"]
+    lines = [
+        "# Map matcher benchmark",
+        "",
+        "Command: `.venv/bin/python benchmarks/bench_match.py`. Machine: shared 2-core VM, "
+        f"load average {tuple(round(x, 1) for x in res['machine']['loadavg'])} "
+        "(other engineers' jobs running): timings are noisy, accuracy is exact.",
+        "",
+        "## Kubička dev tracks (1 Hz)",
+        "",
+        f"- tracks: {s['tracks']}, failures: {s['failures']}",
+        f"- mean correct (Newson–Krumm route mismatch): **{s['mean_correct_1hz']:.4f}**, "
+        f"min {s['min_correct_1hz']:.4f}; below 0.985: {', '.join(s['tracks_below_0.985']) or 'none'}",
+    ]
+    for p in periods:
+        lines.append(
+            f"- thinned to one fix every {p} s: mean correct {s[f'mean_correct_{p}s']:.4f}"
+        )
+    ph = s["phase_seconds"]
+    lines += [
+        f"- speed: **{s['points_per_cpu_s']:,.0f} points per CPU-second** (one core; the "
+        f"process's own CPU time), {s['points_per_s']:,.0f} points/s wall-clock on the "
+        f"shared machine (median per track {s['median_track_points_per_s']:,.0f}), "
+        f"{s['seconds']:.1f} s matching",
+        f"- time split: candidates {ph['candidates_s']:.2f} s, routing {ph['routing_s']:.2f} s, "
+        f"Viterbi + posteriors {ph['viterbi_s']:.2f} s, output {ph['output_s']:.2f} s",
+        f"- peak RSS of the benchmark process: {s['peak_rss_mb']:.0f} MB",
+        "",
+        "| track | fixes | correct | " + " | ".join(f"{p} s" for p in periods) + " | points/s |",
+        "|---|---|---|" + "---|" * len(periods) + "---|",
+    ]
+    for r in res["tracks"]:
+        pps = r["fixes"] / r["seconds"] if r.get("seconds") else float("nan")
+        lines.append(
+            f"| {r['track']} | {r['fixes']} | {r['correct']:.4f} | "
+            + " | ".join(f"{r[f'correct_{p}s']:.3f}" for p in periods)
+            + f" | {pps:,.0f} |"
+        )
+    if "memory" in res:
+        m = res["memory"]
+        lines += [
+            "",
+            "## Memory",
+            "",
+            f"- {m['fixes']} fixes (track 54 plus 1,000 fixes a day later): peak traced "
+            f"(tracemalloc) {m['peak_traced_mb']:.0f} MB, {m['segments']} segments",
+        ]
+    if "simulated" in res:
+        lines += ["", "## Simulated drives (mapfeat.simulate, default noise)", ""]
+        for hz, v in res["simulated"].items():
+            if not isinstance(v, dict):
+                lines.append(f"- {hz}: {v}")
+                continue
+            lines.append(
+                f"- {hz}: {v['fixes']} fixes, on the true edge {v['on_true_edge']:.4f}; "
+                f"prob ≥ 0.9 on {v['prob_ge_0.9_share']:.1%} of fixes, of which "
+                f"{v['prob_ge_0.9_correct']:.1%} on the true edge"
+            )
+            lines += [
+                "",
+                "  | prob bin | n | mean prob | fraction correct |",
+                "  |---|---|---|---|",
+            ]
+            for b in v["reliability"]:
+                lines.append(
+                    f"  | [{b['lo']:.2f}, {b['hi']:.2f}) | {b['n']} | {b['mean_prob']:.3f} | "
+                    f"{b['frac_correct']:.3f} |"
+                )
+            lines.append("")
+    if "leuven" in res:
+        lv = res["leuven"]
+        lines += [
+            "",
+            "## leuvenmapmatching, same tracks (first 200 fixes; its in-memory map without rtree: linear search)",
+            "",
+        ]
+        if "skipped" in lv:
+            lines.append(f"- skipped: {lv['skipped']}")
+        else:
+            for r in lv["tracks"]:
+                lines.append(
+                    f"- {r['track']}: leuven {r['leuven_pts_s']:,.0f} points/s "
+                    f"({r['leuven_matched']}/{r['fixes']} fixes before its lattice stopped), "
+                    f"mapfeat {r['ours_pts_s']:,.0f} points/s (all fixes)"
+                )
+            lines.append(f"- median speed ratio mapfeat / leuven: **{lv['ratio_median']:.0f}×**")
+    return "\n".join(lines) + "\n"
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,177 @@
+"""``mapfeat match``: map-match the GPS traces of a store, or one trace file."""
+
+from __future__ import annotations
+
+import argparse
+import os
+import shutil
+import sys
+import tempfile
+from pathlib import Path
+
+__all__ = ["HELP", "add_arguments", "run", "write_single"]
+
+HELP = "map-match every GPS trace in the store (or one --gps file) onto the road graph"
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Register the options of ``mapfeat match``.
+
+    Parameters
+    ----------
+    parser
+        The verb's sub-parser.
+    """
+    parser.add_argument(
+        "--graph", required=True, metavar="DIR", help="graph folder (mapfeat graph)"
+    )
+    src = parser.add_mutually_exclusive_group(required=True)
+    src.add_argument("--store", metavar="STORE", help="feature store: match every drive's gps")
+    src.add_argument(
+        "--gps", metavar="FILE", help="one trace (.csv, .gpx or .parquet) instead of a store"
+    )
+    parser.add_argument(
+        "--out", metavar="OUTDIR", help="with --gps: folder for matched.parquet and route.parquet"
+    )
+    parser.add_argument(
+        "--drives", metavar="ID,...", help="comma-separated drive ids (default: every drive)"
+    )
+    parser.add_argument("--engine", choices=("local", "ray"), default="local", help="batch engine")
+    parser.add_argument(
+        "--workers", type=int, metavar="N", help="worker processes (default: cores)"
+    )
+    parser.add_argument("--force", action="store_true", help="re-match drives that are current")
+    parser.add_argument(
+        "--sigma-z", type=float, metavar="M", help="GPS noise sigma in m (default: estimated)"
+    )
+    parser.add_argument(
+        "--search-radius", type=float, metavar="M", help="candidate radius without accuracy_m"
+    )
+
+
+def _config(args: argparse.Namespace):
+    from mapfeat.match.config import MatchConfig
+
+    kw = {}
+    if args.sigma_z is not None:
+        kw["sigma_z"] = args.sigma_z
+    if args.search_radius is not None:
+        kw["search_radius_m"] = args.search_radius
+    return MatchConfig(**kw)
+
+
+def write_single(result, out_dir: str | os.PathLike, drive_id: str) -> Path:
+    """Write a ``MatchResult`` as ``OUTDIR/matched.parquet`` and ``OUTDIR/route.parquet``.
+
+    Both files are written to a temporary folder beside ``OUTDIR`` and moved into place
+    only when both are complete, so a failure leaves no partial output.
+
+    Parameters
+    ----------
+    result
+        The match result.
+    out_dir
+        Output folder (created if absent).
+    drive_id
+        Value of the ``drive_id`` column (the store tables' key).
+
+    Returns
+    -------
+    pathlib.Path
+        The output folder.
+    """
+    import pyarrow.parquet as pq
+
+    from mapfeat.errors import InputError
+    from mapfeat.store import conform
+
+    out = Path(out_dir)
+    if out.exists() and not out.is_dir():
+        raise InputError(f"{out}: exists and is not a folder")
+    parent = out.parent if str(out.parent) else Path(".")
+    parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=parent))
+    try:
+        for name, df in (("matched", result.matched), ("route", result.route)):
+            df = df.copy()
+            df.insert(0, "drive_id", drive_id)
+            tbl = conform(name, df, where=f"{out / name}.parquet")
+            pq.write_table(tbl, tmp / f"{name}.parquet", compression="zstd")
+        if not out.exists():
+            os.replace(tmp, out)
+        else:
+            for name in ("route", "matched"):
+                os.replace(tmp / f"{name}.parquet", out / f"{name}.parquet")
+            shutil.rmtree(tmp, ignore_errors=True)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return out
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run ``mapfeat match``.
+
+    Parameters
+    ----------
+    args
+        Parsed arguments.
+
+    Returns
+    -------
+    int
+        0 when every drive is done; 1 when some failed and others were done; 2 when all
+        failed (see the ``errors`` table).
+    """
+    from mapfeat.errors import InputError
+
+    config = _config(args)
+    if args.gps is not None:
+        if not args.out:
+            raise InputError("--gps needs --out OUTDIR")
+        from mapfeat.graph import RoadGraph
+        from mapfeat.io import read_gps
+        from mapfeat.match.trace import Matcher
+
+        df, counts = read_gps(args.gps)
+        graph = RoadGraph.load(args.graph)
+        res = Matcher(graph, config).match(df)
+        write_single(res, args.out, Path(args.gps).stem)
+        st = res.stats
+        print(
+            f"match: {st['fixes']} fixes, {st.get('unmatched', st['fixes'])} unmatched, "
+            f"{st.get('segments', 0)} segment(s) -> {args.out}",
+            file=sys.stderr,
+        )
+        return 0
+    if args.out:
+        raise InputError("--out goes with --gps; with --store the results go into the store")
+    from mapfeat.match.store_job import match_store
+
+    drives = None
+    if args.drives:
+        drives = [d.strip() for d in args.drives.split(",") if d.strip()]
+        if not drives:
+            raise InputError("--drives: no drive id given")
+    if args.workers is not None and args.workers < 1:
+        raise InputError(f"--workers must be >= 1, got {args.workers}")
+    rows = match_store(
+        args.store,
+        args.graph,
+        config,
+        drives=drives,
+        engine=args.engine,
+        workers=args.workers,
+        force=args.force,
+    )
+    counts = {s: sum(r.get("status") == s for r in rows) for s in ("ok", "skipped", "error")}
+    print(
+        f"match: {counts['ok']} drives done, {counts['skipped']} current, {counts['error']} failed",
+        file=sys.stderr,
+    )
+    for r in rows:
+        if r.get("status") == "error":
+            print(f"mapfeat match: drive {r['drive_id']}: {r.get('reason')}", file=sys.stderr)
+    if counts["error"]:
+        return 1 if counts["error"] < len(rows) else 2
+    return 0

@@ -1,0 +1,165 @@
+"""Configuration and result types of the map matcher."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, fields
+
+import pandas as pd
+
+from mapfeat.errors import ConfigError
+
+__all__ = ["MatchConfig", "MatchResult", "MATCHED_COLUMNS", "ROUTE_COLUMNS"]
+
+MATCHED_COLUMNS = ("ts", "edge_id", "offset_m", "snap_lat", "snap_lon", "dist_m", "segment", "prob")
+ROUTE_COLUMNS = ("segment", "seq", "edge_id")
+
+
+@dataclass(frozen=True)
+class MatchConfig:
+    """Parameters of the HMM map matcher (Newson & Krumm 2009).
+
+    Every distance is in metres of the graph's local metric projection, every time in
+    seconds. ``None`` for ``sigma_z`` or ``beta`` means "estimate from the trace". The
+    defaults and their sources are listed in ``docs/match.md``.
+
+    Attributes
+    ----------
+    sigma_z
+        GPS noise σ of the Gaussian emission; ``None``: 1.4826 × the median distance of
+        each fix to its nearest candidate (a MAD estimate), clipped to
+        [``sigma_min``, ``sigma_max``].
+    sigma_min, sigma_max
+        Bounds of the estimated σ_z.
+    beta
+        Scale of the exponential transition on |route − great-circle|; ``None``:
+        estimated per trace (the median over steps of the best pair's deviation / ln 2),
+        clipped to [``beta_min``, ``beta_max``].
+    beta_min, beta_max
+        Bounds of the estimated β.
+    search_radius_m
+        Candidate search radius where a fix has no ``accuracy_m``.
+    accuracy_factor
+        With ``accuracy_m``: radius = clip(accuracy_factor × accuracy_m,
+        ``min_radius_m``, ``max_radius_m``).
+    min_radius_m, max_radius_m
+        Bounds of the per-fix radius.
+    k
+        At most this many candidates per fix (nearest first).
+    max_speed_mps
+        Route search bound by time: a transition's route may not exceed
+        ``max_speed_mps`` × Δt + ``route_slack_m`` (not applied when Δt = 0).
+    route_factor
+        Route search bound by distance: route ≤ ``route_factor`` × great-circle +
+        ``route_slack_m``.
+    route_slack_m
+        Additive slack of both bounds (GPS noise at both ends).
+    uturn_penalty_m
+        Route distance added for a U-turn (at an edge end or mid-edge on a two-way road).
+    rescue_slack_m
+        A step with no route within its bound is searched again with the bound widened
+        by this much before it becomes a break (0 disables).
+    outlier_skip
+        A kept fix that no route reaches from its neighbour while the fixes either side
+        of it reach each other is dropped from the HMM as an outlier (it is placed on
+        the route afterwards, like a thinned fix) rather than breaking the segment.
+    max_gap_s
+        A time gap longer than this starts a new segment.
+    breakage_distance_m
+        Consecutive kept fixes farther apart than this start a new segment.
+    thin_factor
+        Fixes within ``thin_factor`` × σ_z of the last kept fix are thinned before
+        Viterbi (0 disables thinning); they get their position by interpolation.
+    thin_centroid
+        The HMM observes each kept fix's cluster (it and the fixes thinned after it)
+        by its centroid at its mean time, instead of the kept fix itself.
+    interpolate_min_speed_mps
+        A thinned fix between two kept fixes that moved at least this fast along the
+        route is placed by constant-speed interpolation along the route; otherwise
+        (standing still) at its nearest candidate on the route between them.
+    window
+        Number of HMM steps per batched shortest-path search (a tuning knob).
+    """
+
+    sigma_z: float | None = None
+    sigma_min: float = 2.0
+    sigma_max: float = 30.0
+    beta: float | None = 3.0
+    beta_min: float = 1.0
+    beta_max: float = 50.0
+    search_radius_m: float = 50.0
+    accuracy_factor: float = 3.0
+    min_radius_m: float = 25.0
+    max_radius_m: float = 200.0
+    k: int = 16
+    max_speed_mps: float = 55.0
+    route_factor: float = 5.0
+    route_slack_m: float = 60.0
+    uturn_penalty_m: float = 40.0
+    rescue_slack_m: float = 0.0
+    outlier_skip: bool = True
+    max_gap_s: float = 180.0
+    breakage_distance_m: float = 2000.0
+    thin_factor: float = 2.0
+    thin_centroid: bool = False
+    interpolate_min_speed_mps: float = 1.0
+    window: int = 48
+
+    def __post_init__(self) -> None:
+        for f in fields(self):
+            v = getattr(self, f.name)
+            if v is None:
+                if f.name in ("sigma_z", "beta"):
+                    continue
+                raise ConfigError(f"MatchConfig.{f.name} must not be None")
+            if f.name in ("outlier_skip", "thin_centroid"):
+                if not isinstance(v, bool):
+                    raise ConfigError(f"MatchConfig.{f.name} must be a bool, got {v!r}")
+                continue
+            if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
+                raise ConfigError(f"MatchConfig.{f.name} must be a finite number, got {v!r}")
+            if v < 0:
+                raise ConfigError(f"MatchConfig.{f.name} must be >= 0, got {v!r}")
+        for name in ("sigma_z", "beta", "k", "search_radius_m", "window", "max_speed_mps"):
+            v = getattr(self, name)
+            if v is not None and v <= 0:
+                raise ConfigError(f"MatchConfig.{name} must be > 0, got {v!r}")
+        if self.sigma_min > self.sigma_max:
+            raise ConfigError("MatchConfig.sigma_min must be <= sigma_max")
+        if self.beta_min > self.beta_max:
+            raise ConfigError("MatchConfig.beta_min must be <= beta_max")
+        if self.min_radius_m > self.max_radius_m:
+            raise ConfigError("MatchConfig.min_radius_m must be <= max_radius_m")
+
+    def to_dict(self) -> dict:
+        """Return the parameters as a plain dict (for fingerprints and manifests).
+
+        Returns
+        -------
+        dict
+            Field name to value.
+        """
+        return {f.name: getattr(self, f.name) for f in fields(self)}
+
+
+@dataclass(frozen=True)
+class MatchResult:
+    """The outcome of matching one trace.
+
+    Attributes
+    ----------
+    matched
+        One row per input fix, in input order: ``ts``, ``edge_id`` (nullable Int64),
+        ``offset_m``, ``snap_lat``, ``snap_lon``, ``dist_m``, ``segment`` (int32),
+        ``prob``. Unmatched fixes have a NULL ``edge_id`` and NaN position columns.
+    route
+        ``segment``, ``seq``, ``edge_id``: every edge traversed, in driving order,
+        including edges driven between fixes.
+    stats
+        Diagnostics: counts (fixes, kept, unmatched, segments), the σ_z and β used,
+        and seconds spent per phase.
+    """
+
+    matched: pd.DataFrame
+    route: pd.DataFrame
+    stats: dict

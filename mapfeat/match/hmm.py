@@ -1,0 +1,168 @@
+"""Viterbi decoding and forward–backward posteriors on padded candidate arrays.
+
+The HMM has ``n`` steps with at most ``K`` states each. Emissions are ``emit[n, K]``
+(log, ``-inf`` for padding) and transitions ``trans[n-1, K, K]`` (log, ``-inf`` for an
+impossible move). A step whose every transition is impossible starts a new segment: the
+chain restarts from the emissions there, so nothing after a break is dropped.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+__all__ = ["viterbi", "posteriors"]
+
+
+def viterbi(emit: np.ndarray, trans: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Most likely state sequence, with breaks where no transition is possible.
+
+    Parameters
+    ----------
+    emit
+        Log emission scores, shape ``(n, K)``; ``-inf`` pads missing candidates. Every
+        step must have at least one finite entry.
+    trans
+        Log transition scores, shape ``(n - 1, K, K)``; ``trans[t, i, j]`` is the move
+        from state ``i`` at step ``t`` to state ``j`` at step ``t + 1``.
+
+    Returns
+    -------
+    state : numpy.ndarray
+        int64 ``(n,)``: the chosen state index per step.
+    segment : numpy.ndarray
+        int32 ``(n,)``: segment number per step, starting at 0, +1 at each break.
+    """
+    n, k = emit.shape
+    state = np.zeros(n, dtype=np.int64)
+    segment = np.zeros(n, dtype=np.int32)
+    if n == 0:
+        return state, segment
+    back = np.zeros((n, k), dtype=np.int64)
+    starts = np.zeros(n, dtype=bool)
+    starts[0] = True
+    cols = np.arange(k)
+    delta = emit[0].copy()
+    ends = []
+    for t in range(n - 1):
+        s = delta[:, None] + trans[t]
+        b = s.argmax(axis=0)
+        best = s[b, cols] + emit[t + 1]
+        if best.max() == -np.inf:
+            # break: close the current segment at t, restart from emissions at t+1
+            ends.append((t, int(delta.argmax())))
+            starts[t + 1] = True
+            delta = emit[t + 1].copy()
+        else:
+            back[t + 1] = b
+            delta = best
+    ends.append((n - 1, int(delta.argmax())))
+    # backtrack each segment from its end
+    for end, last in ends:
+        state[end] = last
+        t = end
+        while not starts[t]:
+            state[t - 1] = back[t, state[t]]
+            t -= 1
+    segment = (np.cumsum(starts) - 1).astype(np.int32)
+    return state, segment
+
+
+def posteriors(
+    emit: np.ndarray, trans: np.ndarray, segment: np.ndarray, state: np.ndarray
+) -> np.ndarray:
+    """Forward–backward posterior probability of the chosen state at each step.
+
+    Runs in scaled linear space (each step's scores shifted by their maximum before
+    exponentiation, each message renormalised), falling back to log space on a step
+    whose scaled message underflows.
+
+    Parameters
+    ----------
+    emit, trans
+        As for :func:`viterbi`.
+    segment
+        Segment number per step, from :func:`viterbi`; messages do not cross breaks.
+    state
+        Chosen state per step.
+
+    Returns
+    -------
+    numpy.ndarray
+        float64 ``(n,)`` posterior of ``state`` at each step, in [0, 1].
+    """
+    n, k = emit.shape
+    if n == 0:
+        return np.zeros(0)
+    em = np.exp(emit - emit.max(axis=1, keepdims=True))
+    if n > 1:
+        tmax = trans.max(axis=(1, 2), keepdims=True)
+        tmax[~np.isfinite(tmax)] = 0.0
+        tr = np.exp(trans - tmax)
+    else:
+        tr = np.zeros((0, k, k))
+    new_seg = np.empty(n, dtype=bool)
+    new_seg[0] = True
+    new_seg[1:] = segment[1:] != segment[:-1]
+    alpha = np.empty((n, k))
+    a = em[0] / em[0].sum()
+    alpha[0] = a
+    for t in range(1, n):
+        if new_seg[t]:
+            a = em[t] / em[t].sum()
+        else:
+            a = (a @ tr[t - 1]) * em[t]
+            z = a.sum()
+            if not z > 0:
+                a = _log_forward(_log(alpha[t - 1]), trans[t - 1], emit[t])
+            else:
+                a /= z
+        alpha[t] = a
+    post = np.empty(n)
+    b = np.ones(k)
+    p = alpha[n - 1] * b
+    post[n - 1] = p[state[n - 1]] / p.sum()
+    for t in range(n - 2, -1, -1):
+        if new_seg[t + 1]:
+            b = np.ones(k)
+        else:
+            nb = tr[t] @ (em[t + 1] * b)
+            z = nb.sum()
+            if not z > 0:
+                nb = _log_backward(_log(b), trans[t], emit[t + 1])
+            else:
+                nb /= z
+            b = nb
+        p = alpha[t] * b
+        z = p.sum()
+        post[t] = p[state[t]] / z if z > 0 else 0.0
+    return np.clip(post, 0.0, 1.0)
+
+
+def _log(p: np.ndarray) -> np.ndarray:
+    with np.errstate(divide="ignore"):
+        return np.log(p)
+
+
+def _lse(x: np.ndarray, axis: int) -> np.ndarray:
+    m = x.max(axis=axis)
+    m_safe = np.where(np.isfinite(m), m, 0.0)
+    with np.errstate(divide="ignore"):
+        return np.log(np.exp(x - np.expand_dims(m_safe, axis)).sum(axis=axis)) + m_safe
+
+
+def _normalise_log(la: np.ndarray) -> np.ndarray:
+    m = la.max()
+    if not np.isfinite(m):
+        return np.full(la.shape, 1.0 / la.size)
+    p = np.exp(la - m)
+    return p / p.sum()
+
+
+def _log_forward(la: np.ndarray, lt: np.ndarray, le: np.ndarray) -> np.ndarray:
+    with np.errstate(divide="ignore"):
+        return _normalise_log(_lse(la[:, None] + lt, axis=0) + le)
+
+
+def _log_backward(lb: np.ndarray, lt: np.ndarray, le: np.ndarray) -> np.ndarray:
+    with np.errstate(divide="ignore"):
+        return _normalise_log(_lse(lt + (le + lb)[None, :], axis=1))

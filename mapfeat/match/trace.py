@@ -1,0 +1,790 @@
+"""Matching one GPS trace onto a ``RoadGraph``: candidates, HMM, route, output frames."""
+
+from __future__ import annotations
+
+import math
+import time
+
+import numpy as np
+import pandas as pd
+
+from mapfeat.errors import EmptyGraphError, InputError
+from mapfeat.match.config import MATCHED_COLUMNS, MatchConfig, MatchResult
+from mapfeat.match.hmm import posteriors, viterbi
+from mapfeat.match.routing import LineGraph
+
+__all__ = ["Matcher", "match_trace"]
+
+_MAD = 1.4826
+_BLOCK = 2048  # HMM steps per block of transition computation (bounds memory)
+_LN2 = math.log(2.0)
+
+
+def match_trace(graph, trace: pd.DataFrame, config: MatchConfig | None = None) -> MatchResult:
+    """Map-match one GPS trace (Newson & Krumm HMM with Viterbi and posteriors).
+
+    Parameters
+    ----------
+    graph
+        A ``mapfeat.graph.RoadGraph``.
+    trace
+        Fixes with ``ts`` (datetime64, UTC), ``lat``, ``lon`` (WGS84 degrees) and
+        optionally ``accuracy_m``. Order and duplicates are allowed: fixes are matched
+        in time order (stable) and reported in input order. A fix with NaN/NaT or out of
+        range coordinates, or with no road within its search radius, is reported with a
+        NULL ``edge_id``.
+    config
+        Matcher parameters (default ``MatchConfig()``).
+
+    Returns
+    -------
+    MatchResult
+        ``matched`` (one row per input fix) and ``route`` (edges driven per segment).
+
+    Raises
+    ------
+    EmptyGraphError
+        If the graph has no edge.
+    InputError
+        If ``trace`` lacks the ``ts``, ``lat`` or ``lon`` column.
+    """
+    return Matcher(graph, config).match(trace)
+
+
+class Matcher:
+    """A matcher bound to one graph: the turn graph is built once, reused per trace.
+
+    Parameters
+    ----------
+    graph
+        A ``mapfeat.graph.RoadGraph``.
+    config
+        Matcher parameters.
+
+    Raises
+    ------
+    EmptyGraphError
+        If the graph has no edge.
+    """
+
+    def __init__(self, graph, config: MatchConfig | None = None) -> None:
+        if len(getattr(graph, "edge_u", ())) == 0:
+            raise EmptyGraphError("the road graph has no edge: nothing to match onto")
+        config = MatchConfig() if config is None else config
+        self.graph = graph
+        self.config = config
+        self.lines = LineGraph.from_graph(graph, config.uturn_penalty_m)
+        self.edge_len = np.asarray(graph.edge_len_xy, dtype=np.float64)
+        self.edge_ids = np.asarray(graph.edge_id, dtype=np.int64)
+        # build the graph's spatial index for the default radius now, once per matcher
+        gxy = np.asarray(graph.geom_xy[:1], dtype=np.float64)
+        graph.nearest_edges(gxy[:, 0], gxy[:, 1], config.search_radius_m, k=1)
+
+    # ------------------------------------------------------------------ main entry
+    def match(self, trace: pd.DataFrame) -> MatchResult:
+        """Match one trace; see :func:`match_trace`.
+
+        Parameters
+        ----------
+        trace
+            The fixes.
+
+        Returns
+        -------
+        MatchResult
+            The matched fixes and the route.
+        """
+        cfg = self.config
+        timing = {"candidates_s": 0.0, "routing_s": 0.0, "viterbi_s": 0.0, "output_s": 0.0}
+        t0 = time.perf_counter()
+        ts_us, lat, lon, acc = _columns(trace)
+        n = len(ts_us)
+        valid = (
+            (ts_us != np.iinfo(np.int64).min)
+            & np.isfinite(lat)
+            & np.isfinite(lon)
+            & (np.abs(lat) <= 90)
+            & (np.abs(lon) <= 180)
+        )
+        vidx = np.flatnonzero(valid)
+        vidx = vidx[np.argsort(ts_us[vidx], kind="stable")]
+        m = len(vidx)
+        # per valid (time-sorted) fix
+        t_s = (ts_us[vidx] - (ts_us[vidx[0]] if m else 0)) / 1e6
+        x, y = self.graph.to_xy(lon[vidx], lat[vidx])
+        x = np.asarray(x, dtype=np.float64)
+        y = np.asarray(y, dtype=np.float64)
+        radius = np.full(m, cfg.search_radius_m)
+        if acc is not None:
+            a = acc[vidx]
+            ok = np.isfinite(a) & (a > 0)
+            radius[ok] = np.clip(cfg.accuracy_factor * a[ok], cfg.min_radius_m, cfg.max_radius_m)
+        fin = np.isfinite(x) & np.isfinite(y)
+        if m and not fin.all():
+            radius[~fin] = 0.0
+            x = np.where(fin, x, 0.0)
+            y = np.where(fin, y, 0.0)
+        if m:
+            cand = self.graph.nearest_edges(x, y, radius, k=cfg.k)
+            c_pt = np.asarray(cand.point, dtype=np.int64)
+            keepc = fin[c_pt] if not fin.all() else slice(None)
+            c_pt = c_pt[keepc]
+            c_edge = np.asarray(cand.edge, dtype=np.int64)[keepc]
+            c_dist = np.asarray(cand.dist, dtype=np.float64)[keepc]
+            c_off = np.asarray(cand.offset, dtype=np.float64)[keepc]
+            c_px = np.asarray(cand.px, dtype=np.float64)[keepc]
+            c_py = np.asarray(cand.py, dtype=np.float64)[keepc]
+        else:
+            c_pt = c_edge = np.zeros(0, dtype=np.int64)
+            c_dist = c_off = c_px = c_py = np.zeros(0)
+        ncand = np.bincount(c_pt, minlength=m)
+        first = np.zeros(m + 1, dtype=np.int64)
+        np.cumsum(ncand, out=first[1:])
+        has = ncand > 0
+        # sigma_z
+        if cfg.sigma_z is not None:
+            sigma = float(cfg.sigma_z)
+        elif has.any():
+            sigma = _MAD * float(np.median(c_dist[first[:-1][has]]))
+            sigma = float(np.clip(sigma, cfg.sigma_min, cfg.sigma_max))
+        else:
+            sigma = float(cfg.sigma_min)
+        timing["candidates_s"] = time.perf_counter() - t0
+
+        # thinning: keep fixes with candidates, farther than thin_factor*sigma from the last kept
+        with_c = np.flatnonzero(has)
+        # a raw time gap (between any two consecutive valid fixes) follows this fix
+        raw_gaps = np.zeros(m, dtype=np.int64)
+        if m > 1:
+            np.cumsum(np.diff(t_s) > cfg.max_gap_s, out=raw_gaps[1:])
+        gap_after = np.zeros(len(with_c), dtype=bool)
+        gap_after[:-1] = np.diff(raw_gaps[with_c]) > 0
+        kept = _thin(with_c, x, y, cfg.thin_factor * sigma, gap_after)
+        nk = len(kept)
+        # the HMM observation of each kept step: the fix itself, or (thin_centroid) the
+        # centroid and mean time of its cluster (the kept fix and those thinned after it)
+        if nk and cfg.thin_centroid:
+            label = np.searchsorted(kept, with_c, side="right") - 1
+            ccount = np.bincount(label, minlength=nk)
+            hx = np.bincount(label, weights=x[with_c], minlength=nk) / ccount
+            hy = np.bincount(label, weights=y[with_c], minlength=nk) / ccount
+            ht = np.bincount(label, weights=t_s[with_c], minlength=nk) / ccount
+            single = ccount == 1
+        else:
+            hx, hy, ht = x[kept], y[kept], t_s[kept]
+            single = np.ones(nk, dtype=bool)
+        stats = {
+            "fixes": n,
+            "valid": m,
+            "with_candidates": int(has.sum()),
+            "kept": nk,
+            "sigma_z": sigma,
+        }
+        if nk == 0:
+            matched = _empty_matched(trace, n, ts_us)
+            return MatchResult(
+                matched, _route_frame([], []), {**stats, "beta": math.nan, "segments": 0, **timing}
+            )
+
+        outliers_total = 0
+        for attempt in (0, 1):
+            nk = len(kept)
+            # candidates of the kept steps, padded to (steps, kmax): the fix's own for a
+            # single-fix step, else queried at the step's centroid
+            step_of_pt = np.full(m, -1, dtype=np.int64)
+            step_of_pt[kept[single]] = np.flatnonzero(single)
+            ksel = np.flatnonzero(step_of_pt[c_pt] >= 0)
+            kpt = step_of_pt[c_pt[ksel]]
+            k_edge, k_off, k_dist = c_edge[ksel], c_off[ksel], c_dist[ksel]
+            k_px, k_py = c_px[ksel], c_py[ksel]
+            multi = np.flatnonzero(~single)
+            if len(multi):
+                q = self.graph.nearest_edges(hx[multi], hy[multi], radius[kept[multi]], k=cfg.k)
+                kpt = np.concatenate([kpt, multi[np.asarray(q.point, dtype=np.int64)]])
+                k_edge = np.concatenate([k_edge, np.asarray(q.edge, dtype=np.int64)])
+                k_off = np.concatenate([k_off, q.offset])
+                k_dist = np.concatenate([k_dist, q.dist])
+                k_px = np.concatenate([k_px, q.px])
+                k_py = np.concatenate([k_py, q.py])
+                o = np.argsort(kpt, kind="stable")
+                kpt, k_edge, k_off, k_dist, k_px, k_py = (
+                    kpt[o],
+                    k_edge[o],
+                    k_off[o],
+                    k_dist[o],
+                    k_px[o],
+                    k_py[o],
+                )
+            kcnt = np.bincount(kpt, minlength=nk)
+            if (kcnt == 0).any():  # a centroid without candidates: drop that step
+                keep = kcnt > 0
+                kept, hx, hy, ht, single = (kept[keep], hx[keep], hy[keep], ht[keep], single[keep])
+                nk = len(kept)
+                remap = np.cumsum(keep) - 1
+                kpt = remap[kpt]
+                kcnt = kcnt[keep]
+            kfirst = np.zeros(nk + 1, dtype=np.int64)
+            np.cumsum(kcnt, out=kfirst[1:])
+            kmax = max(int(kcnt.max()), 1)
+            srow = kpt
+            srank = np.arange(len(kpt)) - kfirst[kpt]
+            sel = np.arange(len(kpt))
+            CE = np.full((nk, kmax), -1, dtype=np.int64)
+            CO = np.zeros((nk, kmax))
+            CD = np.full((nk, kmax), np.inf)
+            CI = np.full((nk, kmax), -1, dtype=np.int64)  # index into the kc arrays
+            CE[srow, srank] = k_edge
+            CO[srow, srank] = k_off
+            CD[srow, srank] = k_dist
+            CI[srow, srank] = sel
+            emit = -0.5 * (CD / sigma) ** 2
+            emit[CE < 0] = -np.inf
+
+            # transitions
+            t1 = time.perf_counter()
+            kt = ht
+            gc = np.hypot(np.diff(hx), np.diff(hy))
+            dt = np.diff(kt)
+            bound = np.minimum(
+                np.where(dt > 0, cfg.max_speed_mps * dt, np.inf), cfg.route_factor * gc
+            )
+            bound = bound + cfg.route_slack_m
+            gap_fix = with_c[gap_after]  # fixes followed by a raw gap (kept by _thin)
+            forced = np.isin(kept[:-1], gap_fix) | (gc > cfg.breakage_distance_m)
+            # by blocks of steps, so that memory stays bounded on long traces; the
+            # transition scores are kept as float32 |route - gc| until beta is known
+            ns = max(nk - 1, 0)
+            trans = np.empty((ns, kmax, kmax), dtype=np.float32)
+            uturn_mid = np.zeros((ns, kmax, kmax), dtype=bool)
+            best = np.full(ns, np.inf)
+            rescued = 0
+            for b0 in range(0, ns, _BLOCK):
+                b1 = min(b0 + _BLOCK, ns)
+                rd, um = self._route_distances(
+                    CE[b0:b1],
+                    CO[b0:b1],
+                    CE[b0 + 1 : b1 + 1],
+                    CO[b0 + 1 : b1 + 1],
+                    bound[b0:b1],
+                    forced[b0:b1],
+                    sigma,
+                )
+                # rescue: a step with no route within the bound is retried with a wider
+                # bound before it becomes a break (GPS jumps, detours the bound missed)
+                stuck = np.flatnonzero(~forced[b0:b1] & ~np.isfinite(rd).any(axis=(1, 2)))
+                if len(stuck) and cfg.rescue_slack_m > 0:
+                    st = stuck + b0
+                    wide = bound[st] + cfg.rescue_slack_m
+                    rd[stuck], um[stuck] = self._route_distances(
+                        CE[st], CO[st], CE[st + 1], CO[st + 1], wide, forced[st], sigma
+                    )
+                    bound[st] = wide
+                    rescued += int(np.isfinite(rd[stuck]).any(axis=(1, 2)).sum())
+                dev = np.abs(rd - gc[b0:b1, None, None])
+                best[b0:b1] = dev.min(axis=(1, 2))
+                trans[b0:b1] = dev
+                uturn_mid[b0:b1] = um
+            stats["rescued"] = rescued
+            if cfg.beta is not None:
+                beta = float(cfg.beta)
+            else:
+                fb = best[np.isfinite(best)]
+                beta = float(np.median(fb)) / _LN2 if len(fb) else cfg.beta_min
+                beta = float(np.clip(beta, cfg.beta_min, cfg.beta_max))
+            trans *= np.float32(-1.0 / beta)
+            if attempt == 1 or cfg.outlier_skip is False:
+                break
+            # an isolated fix that no route reaches from its neighbours, while they reach
+            # each other, is an outlier: leave it out of the HMM (it is placed on the
+            # route afterwards, like a thinned fix) instead of breaking the segment twice
+            stuck = np.flatnonzero(~forced & ~np.isfinite(best))
+            out = self._outliers(stuck, kept, CE, CO, forced, hx, hy, ht, sigma)
+            if not len(out):
+                break
+            outliers_total += len(out)
+            keep = np.ones(nk, dtype=bool)
+            keep[out] = False
+            kept, hx, hy, ht, single = kept[keep], hx[keep], hy[keep], ht[keep], single[keep]
+        stats["outliers"] = outliers_total
+        stats["kept"] = int(len(kept))
+        timing["routing_s"] = time.perf_counter() - t1
+
+        t2 = time.perf_counter()
+        state, seg = viterbi(emit, trans)
+        prob = posteriors(emit, trans, seg, state)
+        timing["viterbi_s"] = time.perf_counter() - t2
+
+        t3 = time.perf_counter()
+        rows = np.arange(nk)
+        ch_edge = CE[rows, state]
+        ch_off = CO[rows, state]
+        routes, route_pos = self._reconstruct(ch_edge, ch_off, seg, uturn_mid, state, bound)
+        # per valid fix: edge index, offset, snapped point, distance
+        f_e = np.full(m, -1, dtype=np.int64)
+        f_o = np.full(m, np.nan)
+        f_px = np.full(m, np.nan)
+        f_py = np.full(m, np.nan)
+        f_d = np.full(m, np.nan)
+        ck = CI[rows, state]  # kept steps: their centroid's chosen candidate
+        f_e[kept], f_o[kept] = k_edge[ck], k_off[ck]
+        f_px[kept], f_py[kept] = k_px[ck], k_py[ck]
+        f_d[kept] = np.hypot(x[kept] - f_px[kept], y[kept] - f_py[kept])
+        fix_seg = np.full(m, -1, dtype=np.int64)
+        fix_seg[kept] = seg
+        fix_prob = np.full(m, np.nan)
+        fix_prob[kept] = prob
+        thinned = np.setdiff1d(np.flatnonzero(has), kept, assume_unique=True)
+        if len(thinned):
+            # nearest candidate on the route between the kept neighbours, else stay
+            pick, prev = self._assign_thinned(
+                thinned, kept, seg, route_pos, routes, c_edge, c_dist, first
+            )
+            fix_seg[thinned] = seg[prev]
+            fix_prob[thinned] = prob[prev]
+            got = pick >= 0
+            f, c = thinned[got], pick[got]
+            f_e[f], f_o[f], f_px[f], f_py[f], f_d[f] = (
+                c_edge[c],
+                c_off[c],
+                c_px[c],
+                c_py[c],
+                c_dist[c],
+            )
+            f, src = thinned[~got], kept[prev[~got]]
+            f_e[f], f_o[f], f_px[f], f_py[f] = f_e[src], f_o[src], f_px[src], f_py[src]
+            f_d[f] = np.hypot(x[f] - f_px[f], y[f] - f_py[f])
+        # fixes placed by time along the route: the thinned ones, and with
+        # thin_centroid also the kept fixes of clusters (their step is the centroid)
+        place = np.union1d(thinned, kept[~single])
+        if len(place):
+            mid_chosen = (
+                uturn_mid[np.arange(nk - 1), state[:-1], state[1:]]
+                if nk > 1
+                else np.zeros(0, dtype=bool)
+            )
+            st = (k_edge[ck], k_off[ck], k_px[ck], k_py[ck])
+            self._interpolate_thinned(
+                place,
+                ht,
+                st,
+                seg,
+                route_pos,
+                routes,
+                ch_off,
+                mid_chosen,
+                t_s,
+                x,
+                y,
+                prob,
+                fix_prob,
+                f_e,
+                f_o,
+                f_px,
+                f_py,
+                f_d,
+            )
+        matched = self._matched_frame(
+            trace, n, ts_us, vidx, f_e, f_o, f_px, f_py, f_d, fix_seg, fix_prob
+        )
+        route = _route_frame(routes, [self.edge_ids[np.asarray(r, dtype=np.int64)] for r in routes])
+        timing["output_s"] = time.perf_counter() - t3
+        stats.update(
+            beta=beta,
+            segments=len(routes),
+            unmatched=int(matched["edge_id"].isna().sum()),
+            **timing,
+        )
+        return MatchResult(matched, route, stats)
+
+    # ------------------------------------------------------------------ routing
+    def _bounds(self, i: np.ndarray, j: np.ndarray, kept, hx, hy, ht):
+        """Great-circle distance and route bound between kept steps ``i`` and ``j``
+        (``hx``, ``hy``, ``ht``: the steps' positions and times)."""
+        cfg = self.config
+        gc = np.hypot(hx[j] - hx[i], hy[j] - hy[i])
+        dt = ht[j] - ht[i]
+        bound = np.minimum(np.where(dt > 0, cfg.max_speed_mps * dt, np.inf), cfg.route_factor * gc)
+        return gc, bound + cfg.route_slack_m
+
+    def _outliers(self, stuck, kept, CE, CO, forced, x, y, ht, sigma) -> np.ndarray:
+        """Kept steps to drop as outliers, given the steps ``s`` with no move to ``s+1``."""
+        nk = len(kept)
+        if not len(stuck):
+            return np.zeros(0, dtype=np.int64)
+        out = set()
+        # the fix after the stuck step: can s reach s+2 directly?
+        s = stuck[stuck + 2 < nk]
+        s = s[~forced[s + 1]]
+        ok_after = np.zeros(len(s), dtype=bool)
+        if len(s):
+            gc, bound = self._bounds(s, s + 2, kept, x, y, ht)
+            rd, _ = self._route_distances(
+                CE[s], CO[s], CE[s + 2], CO[s + 2], bound, np.zeros(len(s), bool), sigma
+            )
+            ok_after = np.isfinite(rd).any(axis=(1, 2))
+            out.update((s[ok_after] + 1).tolist())
+        # else the stuck step's own fix: can s-1 reach s+1 directly?
+        s2 = np.setdiff1d(stuck, s[ok_after])
+        s2 = s2[(s2 >= 1) & (s2 + 1 < nk)]
+        s2 = s2[~forced[s2 - 1]]
+        if len(s2):
+            gc, bound = self._bounds(s2 - 1, s2 + 1, kept, x, y, ht)
+            rd, _ = self._route_distances(
+                CE[s2 - 1],
+                CO[s2 - 1],
+                CE[s2 + 1],
+                CO[s2 + 1],
+                bound,
+                np.zeros(len(s2), bool),
+                sigma,
+            )
+            out.update(s2[np.isfinite(rd).any(axis=(1, 2))].tolist())
+        return np.asarray(sorted(out), dtype=np.int64)
+
+    def _route_distances(
+        self,
+        Ef: np.ndarray,
+        Of: np.ndarray,
+        Et: np.ndarray,
+        Ot: np.ndarray,
+        bound: np.ndarray,
+        forced: np.ndarray,
+        sigma: float,
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Route distance ``(s, K, K)`` from candidates ``Ef/Of[s, K]`` to ``Et/Ot[s, K]``
+        (inf where no route within ``bound[s]``), and whether it is a mid-edge U-turn."""
+        cfg = self.config
+        ns, k = Ef.shape
+        L = self.edge_len
+        ei = Ef[:, :, None]
+        ej = Et[:, None, :]
+        oi = Of[:, :, None]
+        oj = Ot[:, None, :]
+        out_shape = (ns, k, k)
+        valid = (ei >= 0) & (ej >= 0) & ~forced[:, None, None]
+        efs = np.where(Ef >= 0, Ef, 0)
+        ets = np.where(Et >= 0, Et, 0)
+        leni = L[efs][:, :, None]
+        tail = leni - oi  # rest of the source edge after the candidate
+        head = (L[ets] - Ot)[:, None, :]  # rest of the target edge after the candidate
+        lines = self.lines
+        # network distances, by windows of steps
+        net = np.full(out_shape, np.inf)
+        rowmap = np.full(len(L), -1, dtype=np.int64)
+        colmap = np.full(len(L), -1, dtype=np.int64)
+        w = int(cfg.window)
+        for a in range(0, ns, w):
+            b = min(a + w, ns)
+            if not valid[a:b].any():
+                continue
+            fa, ta = Ef[a:b], Et[a:b]
+            srcs = np.unique(fa[fa >= 0])
+            tgts = np.unique(ta[ta >= 0])
+            bw = bound[a:b][~forced[a:b]]
+            bmax = float(bw.max())
+            limit = bmax + float(L[tgts].max()) + cfg.uturn_penalty_m
+            dist, _, tgt_local = lines.distances(srcs, tgts, limit, bmax)
+            rowmap[srcs] = np.arange(len(srcs))
+            colmap[tgts] = tgt_local
+            dd = dist[rowmap[efs[a:b]][:, :, None], colmap[ets[a:b]][:, None, :]]
+            rowmap[srcs] = -1
+            colmap[tgts] = -1
+            net[a:b] = tail[a:b] + dd - head[a:b]
+        # same edge: forward, or backward (GPS noise: staying, route 0, so that the
+        # transition costs the great-circle step itself; never a U-turn)
+        same = ei == ej
+        route = np.where(same, np.maximum(oj - oi, 0.0), net)
+        # mid-edge U-turn onto the reverse edge (two-way road)
+        rev = (lines.edge_reverse[efs][:, :, None] == ej) | (
+            (lines.edge_v[efs][:, :, None] == lines.edge_u[ets][:, None, :])
+            & (lines.edge_u[efs][:, :, None] == lines.edge_v[ets][:, None, :])
+        )
+        mid = np.abs((leni - oj) - oi) + cfg.uturn_penalty_m
+        use_mid = rev & (mid < route)
+        route = np.where(use_mid, mid, route)
+        route = np.where(valid & (route <= bound[:, None, None]), route, np.inf)
+        umid = use_mid & np.isfinite(route)
+        return route, umid
+
+    def _reconstruct(self, ch_edge, ch_off, seg, uturn_mid, state, bound):
+        """Edge sequence per segment and each kept step's position in it."""
+        nk = len(ch_edge)
+        lines = self.lines
+        # which transitions need a path search
+        need = []
+        if nk > 1:
+            t = np.arange(nk - 1)
+            cont = seg[1:] == seg[:-1]
+            ea, eb = ch_edge[:-1], ch_edge[1:]
+            direct = (lines.edge_v[ea] == lines.edge_u[eb]) & ~lines.is_uturn(ea, eb)
+            mid = uturn_mid[t, state[:-1], state[1:]]
+            search = cont & (ea != eb) & ~direct & ~mid
+            need = np.flatnonzero(search)
+        paths: dict[int, np.ndarray] = {}
+        w = int(self.config.window)
+        for a in range(0, len(need), w):
+            steps = need[a : a + w]
+            pairs = np.column_stack([ch_edge[steps], ch_edge[steps + 1]])
+            bmax = float(bound[steps].max())
+            limit = bmax + float(self.edge_len[pairs[:, 1]].max()) + self.config.uturn_penalty_m
+            for s, p in zip(steps, lines.paths(pairs, limit, bmax), strict=True):
+                paths[int(s)] = p
+        routes: list[list[int]] = []
+        pos = np.zeros(nk, dtype=np.int64)
+        cur: list[int] = []
+        for i in range(nk):
+            e = int(ch_edge[i])
+            if i == 0 or seg[i] != seg[i - 1]:
+                if cur:
+                    routes.append(cur)
+                cur = [e]
+            else:
+                p = paths.get(i - 1)
+                if p is not None and len(p):
+                    cur.extend(int(v) for v in p)
+                if cur[-1] != e:
+                    cur.append(e)
+            pos[i] = len(cur) - 1
+        routes.append(cur)
+        return routes, pos
+
+    def _assign_thinned(
+        self, thinned, kept, seg, route_pos, routes, c_edge, c_dist, first
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Each thinned fix's nearest candidate on the route between its kept
+        neighbours (-1: none there), and its previous kept step."""
+        j = np.searchsorted(kept, thinned) - 1  # previous kept step (>= 0: first is kept)
+        j = np.clip(j, 0, len(kept) - 1)
+        nk = len(kept)
+        pick = np.full(len(thinned), -1, dtype=np.int64)
+        for i, (f, a) in enumerate(zip(thinned.tolist(), j.tolist(), strict=True)):
+            s = int(seg[a])
+            b = a + 1 if a + 1 < nk and seg[a + 1] == s else a
+            piece = set(routes[s][route_pos[a] : route_pos[b] + 1])
+            bd = np.inf
+            for c in range(first[f], first[f + 1]):
+                if c_dist[c] < bd and int(c_edge[c]) in piece:
+                    bd = c_dist[c]
+                    pick[i] = c
+        return pick, j
+
+    def _interpolate_thinned(
+        self,
+        fixes,
+        ht,
+        st,
+        seg,
+        route_pos,
+        routes,
+        ch_off,
+        mid_chosen,
+        t_s,
+        x,
+        y,
+        prob,
+        fix_prob,
+        f_e,
+        f_o,
+        f_px,
+        f_py,
+        f_d,
+    ) -> None:
+        """Place ``fixes`` on the matched route by time (in place): between two steps
+        that moved along the route by constant-speed interpolation, between two steps
+        that stood still at the earlier step's position, before the first / after the
+        last step at that step's position; other intervals (a U-turn, a break, Δt = 0)
+        keep the placement they have. ``ht``: step times; ``st``: the steps' chosen
+        (edge, offset, x, y)."""
+        cfg = self.config
+        nk = len(ht)
+        st_e, st_o, st_px, st_py = st
+        a_raw = np.searchsorted(ht, t_s[fixes], side="right") - 1
+        edge_case = np.flatnonzero((a_raw < 0) | (a_raw >= nk - 1))
+        if len(edge_case):  # before the first or after the last step: stay there
+            f = fixes[edge_case]
+            j = np.clip(a_raw[edge_case], 0, nk - 1)
+            f_e[f], f_o[f], f_px[f], f_py[f] = st_e[j], st_o[j], st_px[j], st_py[j]
+            f_d[f] = np.hypot(x[f] - f_px[f], y[f] - f_py[f])
+            fix_prob[f] = prob[j]
+        if nk < 2:
+            return
+        allr = np.concatenate([np.asarray(r, dtype=np.int64) for r in routes])
+        base = np.zeros(len(routes), dtype=np.int64)
+        np.cumsum([len(r) for r in routes[:-1]], out=base[1:])
+        cum = np.zeros(len(allr) + 1)
+        np.cumsum(self.edge_len[allr], out=cum[1:])
+        ridx = base[seg] + route_pos
+        s_k = cum[ridx] + ch_off
+        a = np.clip(a_raw, 0, nk - 2)
+        b = a + 1
+        ta = ht[a]
+        dtk = ht[b] - ta
+        ds = s_k[b] - s_k[a]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            speed = ds / dtk
+            frac = np.clip((t_s[fixes] - ta) / dtk, 0.0, 1.0)
+        base_ok = (a_raw >= 0) & (a_raw <= nk - 2) & (seg[b] == seg[a]) & ~mid_chosen[a]
+        base_ok &= dtk > 0
+        moving = base_ok & (ds >= 0) & (speed >= cfg.interpolate_min_speed_mps)
+        # standing still between the two steps: stay at the earlier step's position
+        still = np.flatnonzero(base_ok & ~moving)
+        if len(still):
+            f, j = fixes[still], a[still]
+            f_e[f], f_o[f], f_px[f], f_py[f] = st_e[j], st_o[j], st_px[j], st_py[j]
+            f_d[f] = np.hypot(x[f] - f_px[f], y[f] - f_py[f])
+            fix_prob[f] = prob[j]
+        if not moving.any():
+            return
+        a, b, f, frac = a[moving], b[moving], fixes[moving], frac[moving]
+        s_f = s_k[a] + ds[moving] * frac
+        k = np.clip(np.searchsorted(cum, s_f, side="right") - 1, ridx[a], ridx[b])
+        e = allr[k]
+        off = np.clip(s_f - cum[k], 0.0, self.edge_len[e])
+        px, py, _ = self.graph.interpolate(e, off)
+        f_e[f] = e
+        f_o[f] = off
+        f_px[f] = px
+        f_py[f] = py
+        f_d[f] = np.hypot(x[f] - px, y[f] - py)
+        fix_prob[f] = np.minimum(prob[a], prob[b])
+
+    def _matched_frame(
+        self, trace, n, ts_us, vidx, f_e, f_o, f_px, f_py, f_d, fix_seg, fix_prob
+    ) -> pd.DataFrame:
+        g = self.graph
+        edge = np.full(n, -1, dtype=np.int64)
+        off = np.full(n, np.nan)
+        dist = np.full(n, np.nan)
+        slat = np.full(n, np.nan)
+        slon = np.full(n, np.nan)
+        prob = np.full(n, np.nan)
+        segv = np.full(n, -1, dtype=np.int64)
+        ok = f_e >= 0
+        rows = vidx[ok]
+        edge[rows] = self.edge_ids[f_e[ok]]
+        off[rows] = f_o[ok]
+        dist[rows] = f_d[ok]
+        if ok.any():
+            lo, la = g.to_lonlat(f_px[ok], f_py[ok])
+            slon[rows] = lo
+            slat[rows] = la
+        prob[rows] = fix_prob[ok]
+        segv[vidx] = fix_seg
+        segv = _fill_segments(segv, ts_us)
+        eid = pd.array(np.where(edge >= 0, edge, 0), dtype="Int64")
+        eid[edge < 0] = pd.NA
+        return pd.DataFrame(
+            {
+                "ts": _ts_column(trace, n),
+                "edge_id": eid,
+                "offset_m": off,
+                "snap_lat": slat,
+                "snap_lon": slon,
+                "dist_m": dist,
+                "segment": segv.astype(np.int32),
+                "prob": prob,
+            },
+            columns=list(MATCHED_COLUMNS),
+        )
+
+
+# ---------------------------------------------------------------------- helpers
+def _columns(trace: pd.DataFrame):
+    if not isinstance(trace, pd.DataFrame):
+        raise InputError(f"trace must be a pandas DataFrame, got {type(trace).__name__}")
+    missing = [c for c in ("ts", "lat", "lon") if c not in trace.columns]
+    if missing:
+        raise InputError(f"trace lacks column(s) {', '.join(missing)} (needs ts, lat, lon)")
+    ts = _to_datetime(trace["ts"])
+    ts_us = ts.dt.tz_localize(None).to_numpy(dtype="datetime64[us]").view(np.int64).copy()
+    lat = pd.to_numeric(trace["lat"], errors="coerce").to_numpy(dtype=np.float64, na_value=np.nan)
+    lon = pd.to_numeric(trace["lon"], errors="coerce").to_numpy(dtype=np.float64, na_value=np.nan)
+    acc = None
+    if "accuracy_m" in trace.columns:
+        acc = pd.to_numeric(trace["accuracy_m"], errors="coerce").to_numpy(
+            dtype=np.float64, na_value=np.nan
+        )
+    return ts_us, lat, lon, acc
+
+
+def _ts_column(trace: pd.DataFrame, n: int) -> pd.Series:
+    return pd.Series(_to_datetime(trace["ts"]).to_numpy(), dtype="datetime64[us, UTC]")
+
+
+def _to_datetime(col: pd.Series) -> pd.Series:
+    """Timestamps as ``datetime64[us, UTC]``; numbers are epoch seconds; bad values NaT."""
+    if pd.api.types.is_numeric_dtype(col) and not pd.api.types.is_bool_dtype(col):
+        ts = pd.to_datetime(col, unit="s", utc=True, errors="coerce")
+    else:
+        ts = pd.to_datetime(col, utc=True, errors="coerce")
+    return ts.dt.as_unit("us").reset_index(drop=True)
+
+
+def _thin(cand_pts: np.ndarray, x, y, min_dist: float, gap_after: np.ndarray) -> np.ndarray:
+    """Keep the first and last fix, both fixes around a time gap, and every fix farther
+    than ``min_dist`` from the last kept one."""
+    if len(cand_pts) <= 2 or min_dist <= 0:
+        return cand_pts
+    xs = x[cand_pts].tolist()
+    ys = y[cand_pts].tolist()
+    gaps = gap_after.tolist()
+    d2 = min_dist * min_dist
+    keep = [0]
+    lx, ly = xs[0], ys[0]
+    for i in range(1, len(xs)):
+        dx = xs[i] - lx
+        dy = ys[i] - ly
+        if dx * dx + dy * dy > d2 or gaps[i] or gaps[i - 1]:
+            keep.append(i)
+            lx, ly = xs[i], ys[i]
+    if keep[-1] != len(xs) - 1:
+        keep.append(len(xs) - 1)
+    return cand_pts[np.asarray(keep, dtype=np.int64)]
+
+
+def _fill_segments(segv: np.ndarray, ts_us: np.ndarray) -> np.ndarray:
+    """Unmatched fixes take the segment of the matched fix before them in time (or 0)."""
+    order = np.argsort(
+        np.where(ts_us == np.iinfo(np.int64).min, np.iinfo(np.int64).max, ts_us), kind="stable"
+    )
+    s = segv[order]
+    idx = np.where(s >= 0, np.arange(len(s)), -1)
+    np.maximum.accumulate(idx, out=idx)
+    filled = np.where(idx >= 0, s[np.maximum(idx, 0)], 0)
+    # before the first matched fix: the first segment
+    out = np.empty_like(segv)
+    out[order] = np.maximum(filled, 0)
+    return out
+
+
+def _empty_matched(trace: pd.DataFrame, n: int, ts_us: np.ndarray) -> pd.DataFrame:
+    eid = pd.array([pd.NA] * n, dtype="Int64")
+    nan = np.full(n, np.nan)
+    return pd.DataFrame(
+        {
+            "ts": _ts_column(trace, n),
+            "edge_id": eid,
+            "offset_m": nan,
+            "snap_lat": nan.copy(),
+            "snap_lon": nan.copy(),
+            "dist_m": nan.copy(),
+            "segment": np.zeros(n, dtype=np.int32),
+            "prob": nan.copy(),
+        },
+        columns=list(MATCHED_COLUMNS),
+    )
+
+
+def _route_frame(routes, edge_ids) -> pd.DataFrame:
+    if not routes:
+        return pd.DataFrame(
+            {
+                "segment": pd.Series([], dtype=np.int32),
+                "seq": pd.Series([], dtype=np.int32),
+                "edge_id": pd.Series([], dtype=np.int64),
+            }
+        )
+    seg = np.concatenate([np.full(len(r), s, dtype=np.int32) for s, r in enumerate(routes)])
+    seq = np.concatenate([np.arange(len(r), dtype=np.int32) for r in routes])
+    eid = np.concatenate([np.asarray(e, dtype=np.int64) for e in edge_ids])
+    return pd.DataFrame({"segment": seg, "seq": seq, "edge_id": eid})
