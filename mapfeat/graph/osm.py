@@ -158,6 +158,13 @@ def sniff_osm(path: Path) -> str:
         raise OSMFileError(f"{path}: XML with a DOCTYPE or entity declaration is refused (unsafe)")
     # the first element after the declaration and comments must be <osm ...>
     body = re.sub(rb"<\?.*?\?>|<!--.*?-->", b"", text, flags=re.DOTALL).lstrip()
+    if body.upper().startswith(b"<!DOCTYPE"):  # pushed past the head check by comments
+        raise OSMFileError(f"{path}: XML with a DOCTYPE or entity declaration is refused (unsafe)")
+    if body.startswith(b"<!--"):  # a comment longer than the head: no root element seen
+        raise OSMFileError(
+            f"{path}: no <osm> root element in the first {_HEAD_BYTES // 1024} KiB "
+            "(comment too long?)"
+        )
     m = re.match(rb"<([A-Za-z_][\w.:-]*)", body)
     if not m or m.group(1) != b"osm":
         root = m.group(1).decode(errors="replace") if m else "?"
