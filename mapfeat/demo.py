@@ -1,0 +1,211 @@
+"""``mapfeat demo``: the whole flow on a simulated town, from drives to the paper's tables.
+
+Stages (one progress line each on stderr): simulate → graph → ingest → match → extract →
+train the five ``pipelines/model*.toml`` configs at demo size → evaluate and compare
+them (``report/report.md``). ``--quick`` is a small run for the test suite.
+
+Layout of ``OUT``: ``sim/`` (simulator output), ``graph/``, ``store/``,
+``runs/<config name>/`` and ``report/``. A re-run over the same ``OUT`` starts afresh.
+"""
+
+from __future__ import annotations
+
+import argparse
+import shutil
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+from mapfeat.errors import ConfigError, MapfeatError
+
+__all__ = [
+    "HELP",
+    "DemoSize",
+    "DEMO_SIZE",
+    "QUICK_SIZE",
+    "add_arguments",
+    "run",
+    "run_demo",
+    "pipeline_configs",
+]
+
+HELP = "run the whole flow on a simulated town: simulate, graph, ingest, match, extract, train, evaluate"
+
+
+@dataclass(frozen=True)
+class DemoSize:
+    """How big the demo is.
+
+    Attributes
+    ----------
+    drives
+        Simulated drives (the train/val/test split is by drive).
+    minutes
+        Simulated minutes per drive.
+    image_width, image_height
+        Camera frame size of the simulator.
+    train_overrides
+        Overrides applied over every ``pipelines/model*.toml``.
+    """
+
+    drives: int
+    minutes: float
+    image_width: int
+    image_height: int
+    train_overrides: tuple[tuple[str, object], ...]
+
+
+# ~40 simulated minutes in all. On top of the trainer's DEMO_OVERRIDES: a 10x larger
+# learning rate and 400 steps over all drivelets. With the paper's 1e-4 and 150 steps the
+# demo models stay at the constant predictor (A_s and A_v equal those of predicting the
+# training mean; see docs/evaluate.md, "Findings"), and no comparison means anything.
+DEMO_SIZE = DemoSize(
+    drives=8,
+    minutes=5.0,
+    image_width=64,
+    image_height=32,
+    train_overrides=(
+        ("trainer.lr", 1e-3),
+        ("trainer.max_steps_per_epoch", 400),
+        ("data.max_drivelets", 0),
+    ),
+)
+# a few simulated minutes, small frames, a handful of optimisation steps.
+QUICK_SIZE = DemoSize(drives=5, minutes=0.6, image_width=64, image_height=32, train_overrides=())
+
+
+class _Stages:
+    """Numbered progress lines on stderr."""
+
+    def __init__(self, total: int) -> None:
+        self.total, self.i, self.t0 = total, 0, time.perf_counter()
+
+    def run(self, name: str, func, *args, **kwargs):
+        self.i += 1
+        t = time.perf_counter()
+        print(f"mapfeat demo: [{self.i}/{self.total}] {name} ...", file=sys.stderr, flush=True)
+        out = func(*args, **kwargs)
+        print(
+            f"mapfeat demo: [{self.i}/{self.total}] {name} done in {time.perf_counter() - t:.1f} s",
+            file=sys.stderr,
+            flush=True,
+        )
+        return out
+
+
+def pipeline_configs() -> list[Path]:
+    """The five Table-1 configs ``pipelines/model*.toml``, in model order.
+
+    Returns
+    -------
+    list of pathlib.Path
+        The config files.
+    """
+    here = Path(__file__).resolve()
+    for root in (here.parents[1], Path.cwd()):
+        found = sorted((root / "pipelines").glob("model*.toml"))
+        if found:
+            return found
+    raise ConfigError(
+        f"no pipelines/model*.toml found beside {here.parents[1]} or in {Path.cwd()}: "
+        "run the demo from a mapfeat checkout"
+    )
+
+
+def _cli(argv: list[str]) -> None:
+    from mapfeat.cli import main
+
+    rc = main(argv)
+    if rc != 0:
+        raise MapfeatError(
+            f"stage `mapfeat {' '.join(argv[:1])}` failed (exit {rc}); see its message above"
+        )
+
+
+def run_demo(out: str | Path = "mapfeat-demo", quick: bool = False) -> Path:
+    """Run the whole flow and return the report folder.
+
+    Parameters
+    ----------
+    out
+        Working folder (replaced if it holds an earlier demo).
+    quick
+        The small size (for tests, under two minutes).
+
+    Returns
+    -------
+    pathlib.Path
+        The report folder (``OUT/report``) holding ``report.md``.
+    """
+    from mapfeat.evaluate import evaluate
+    from mapfeat.simulate import SimConfig, simulate
+    from mapfeat.train import config as tc
+    from mapfeat.train import load_config, train
+
+    size = QUICK_SIZE if quick else DEMO_SIZE
+    overrides = dict(tc.QUICK_OVERRIDES if quick else tc.DEMO_OVERRIDES)
+    overrides.update(dict(size.train_overrides))
+    overrides["trainer.device"] = "cpu"
+    configs = pipeline_configs()
+    out = Path(out)
+    if out.exists():
+        if not (out / "sim").exists() and any(out.iterdir()):
+            raise ConfigError(
+                f"{out}: exists and is not a mapfeat demo folder; choose another --out"
+            )
+        shutil.rmtree(out)
+    out.mkdir(parents=True)
+    sim, graph, store, runs, report = (out / n for n in ("sim", "graph", "store", "runs", "report"))
+    st = _Stages(6 + len(configs))
+    st.run(
+        f"simulate {size.drives} drives x {size.minutes:g} min",
+        simulate,
+        sim,
+        SimConfig(
+            seed=0,
+            minutes=size.minutes,
+            drives=size.drives,
+            image_width=size.image_width,
+            image_height=size.image_height,
+            truth_features=False,
+            progress=False,
+        ),
+    )
+    st.run("graph", _cli, ["graph", "--osm", str(sim / "town.osm"), "--out", str(graph)])
+    st.run("ingest", _cli, ["ingest", "--src", str(sim), "--store", str(store)])
+    st.run("match", _cli, ["match", "--graph", str(graph), "--store", str(store)])
+    st.run("extract", _cli, ["extract", "--graph", str(graph), "--store", str(store)])
+    run_dirs = []
+    for path in configs:
+        cfg = load_config(path, overrides)
+        d = runs / path.stem
+        st.run(f"train {path.stem}", train, store, cfg, d, graph=graph, progress=False)
+        run_dirs.append(d)
+    st.run(
+        "evaluate and compare",
+        evaluate,
+        store,
+        run_dirs[0],
+        report,
+        compare=tuple(run_dirs[1:]),
+        pid_reference=run_dirs[-1],
+    )
+    print(
+        f"mapfeat demo: done in {time.perf_counter() - st.t0:.0f} s; report: {report / 'report.md'}",
+        file=sys.stderr,
+    )
+    return report
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--out", default="mapfeat-demo", help="working folder (default ./mapfeat-demo)"
+    )
+    parser.add_argument("--quick", action="store_true", help="a small run (under two minutes)")
+
+
+def run(args: argparse.Namespace) -> int:
+    report = run_demo(args.out, quick=args.quick)
+    print(report / "report.md")
+    return 0
