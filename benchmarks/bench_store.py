@@ -219,6 +219,17 @@ def bench_query(drives: int, rows: int, repeat: int) -> dict:
             "cpu_s": round(statistics.median(_CPU["pull_a"]), 3),
             "rows_per_s": round(len(df) / statistics.median(times)),
         }
+        times, df = _timed(
+            lambda: con.sql(pull_sql).to_arrow_table().to_pandas(),
+            max(1, repeat - 1),
+            "pull_a_arrow",
+        )
+        res["pull_scenario_a_arrow_pandas"] = {
+            "rows": len(df),
+            "median_s": round(statistics.median(times), 3),
+            "cpu_s": round(statistics.median(_CPU["pull_a_arrow"]), 3),
+            "rows_per_s": round(len(df) / statistics.median(times)),
+        }
         times, df = _timed(lambda: con.execute("SELECT * FROM scenario_b").df(), 1, "pull_b")
         res["pull_scenario_b_all_columns_pandas"] = {
             "rows": len(df),
@@ -309,7 +320,8 @@ def _markdown(r: dict) -> str:
     for k in ("count_scenario_a", "count_scenario_b", "count_features", "count_samples_with_can"):
         lines.append(f"| `{k}` | {q[k]['rows']:,} | {q[k]['median_s']} | {q[k]['cpu_s']} |")
     for key, label in (
-        ("pull_scenario_a_pandas", "pull scenario_a (7 cols) to pandas"),
+        ("pull_scenario_a_pandas", "pull scenario_a (7 cols) to pandas, `.df()`"),
+        ("pull_scenario_a_arrow_pandas", "same, `con.sql(q).to_arrow_table().to_pandas()`"),
         ("pull_scenario_b_all_columns_pandas", "pull scenario_b (all cols) to pandas"),
         ("pull_one_drive_samples_pandas", "one drive of samples (all cols) to pandas"),
     ):

@@ -722,3 +722,180 @@ def test_stale_temp_files_are_removed_on_next_write(tmp_path):
     os.utime(stale, (0, 0))
     store.write("gps", "d", df, {})
     assert not stale.exists() and fresh.exists()
+
+
+# ------------------------------------------------------------------- store as a URI
+
+
+def test_store_uri_ingest_read_views_query_and_rerun(kubicka, tmp_path, capsys):
+    src, tracks = kubicka
+    local = tmp_path / "uri store"  # a space: the URI is percent-encoded
+    uri = local.as_uri()
+    assert uri.startswith("file:///") and "%20" in uri
+    rows = ingest(src, uri, workers=1)
+    assert [r["status"] for r in rows] == ["ok"] * 3
+    st = Store(uri)
+    assert st.remote is not None and st.root == uri and st.exists()
+    assert st.path("gps", TRACKS[0]) == f"{uri}/gps/drive_id={TRACKS[0]}/part-0.parquet"
+    assert (local / "gps" / f"drive_id={TRACKS[0]}" / "part-0.parquet").is_file()
+    assert (local / "gps" / f"drive_id={TRACKS[0]}" / "_manifest.json").is_file()
+    assert not list(local.rglob("*.tmp"))
+    assert st.drive_ids("gps") == sorted(TRACKS)
+    # the same bytes as a store given as a plain path
+    plain = Store(local)
+    for t, raw in tracks.items():
+        got = st.read("gps", t)
+        assert len(got) == len(raw.drop_duplicates())
+        pd.testing.assert_frame_equal(got, plain.read("gps", t))
+        assert st.manifest("gps", t) == plain.manifest("gps", t)
+    assert st.manifest("gps", "nope") is None
+    # writes through the URI: features, errors
+    st.write("features", TRACKS[0], _features(3), {"fingerprint": "f"})
+    assert st.is_current("features", TRACKS[0], "f")
+    st.record_error("match", "00000042", "no graph")
+    assert st.drive_ids("errors") == ["00000042"]
+    assert st.errors("match")["reason"].tolist() == ["no graph"]
+    assert plain.errors("match")["reason"].tolist() == ["no graph"]
+    st.clear_error("match", "00000042")
+    assert st.errors().empty and not (local / "errors" / "stage=match").exists()
+    con = open_store(uri)
+    assert {r[0] for r in con.execute("SHOW TABLES").fetchall()} >= set(ALL_VIEWS)
+    assert con.execute("select count(*) from gps").fetchone()[0] == sum(
+        len(r.drop_duplicates()) for r in tracks.values()
+    )
+    assert con.execute("select count(*) from samples").fetchone() == (3,)
+    con.close()
+    assert main(["query", "--store", uri, "select distinct drive_id from gps order by 1"]) == 0
+    out = capsys.readouterr().out
+    assert "00000090" in out and "00000003" in out
+    out_csv = tmp_path / "n.csv"
+    sql = "select drive_id, count(*) n from gps group by 1 order by 1"
+    assert main(["query", "--store", uri, sql, "--out", str(out_csv)]) == 0
+    assert pd.read_csv(out_csv, dtype={"drive_id": str})["drive_id"].tolist() == sorted(TRACKS)
+    inside = local / "x.csv"
+    assert main(["query", "--store", uri, sql, "--out", str(inside)]) == 2
+    assert "inside the store" in capsys.readouterr().err
+    # a second run writes nothing; --force rewrites through the URI
+    before = _snapshot(local)
+    assert [r["status"] for r in ingest(src, uri, workers=1)] == ["skipped"] * 3
+    assert _snapshot(local) == before
+    assert main(["ingest", "--src", str(src), "--store", uri, "--workers", "1"]) == 0
+    assert _snapshot(local) == before
+    assert [r["status"] for r in ingest(src, uri, force=True, workers=1)] == ["ok"] * 3
+    assert main(["query", "--store", (tmp_path / "none").as_uri(), "select 1"]) == 2
+    assert "not found" in capsys.readouterr().err
+
+
+def test_store_uri_failed_write_leaves_store_as_before(tmp_path, monkeypatch):
+    uri = (tmp_path / "st").as_uri()
+    store = Store(uri)
+    assert not store.exists() and store.drive_ids("gps") == []
+    assert open_store(uri).execute("select count(*) from samples").fetchone() == (0,)
+    store.write(
+        "gps", "a", pd.DataFrame({"ts": [T0], "lat": [1.0], "lon": [2.0]}), {"fingerprint": "1"}
+    )
+    before = _snapshot(tmp_path / "st")
+    real = pq.write_table
+
+    def half_then_fail(table, where, **kw):
+        real(table.slice(0, 1), where, **kw)
+        where.write(b"\x00" * 100)
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(pq, "write_table", half_then_fail)
+    new = pd.DataFrame({"ts": [T0, T0 + pd.Timedelta(1, "s")], "lat": [5.0, 6.0], "lon": [2.0] * 2})
+    for drive in ("a", "b"):
+        with pytest.raises(StoreError, match="No space left"):
+            store.write("gps", drive, new, {"fingerprint": "2"})
+    assert _snapshot(tmp_path / "st") == before
+    monkeypatch.undo()
+    assert store.read("gps", "a")["lat"].tolist() == [1.0]
+    with pytest.raises(StoreError, match="no such partition"):
+        store.read("gps", "b")
+    (tmp_path / "file").write_text("x")
+    with pytest.raises(StoreError, match="not a directory"):
+        Store((tmp_path / "file").as_uri())
+
+
+def test_scenario_views_equal_samples_filtered_randomised(tmp_path):
+    """The scenario views' CAN/frame joins equal ``samples WHERE cond`` on messy data."""
+    from mapfeat.store import SCENARIOS
+
+    rng = np.random.default_rng(7)
+    store = Store(tmp_path)
+    for drive in ("d1", "00000002"):
+        n = 400
+        df = _features(
+            n,
+            dist_traffic_light_m=np.where(rng.random(n) < 0.5, rng.uniform(0, 80, n), np.nan),
+            dist_pedestrian_crossing_m=rng.uniform(0, 80, n),
+            speed_limit_kmh=rng.choice([30.0, 50.0, 80.0], n),
+            curvature_1pm=rng.exponential(0.01, n),
+            dist_intersection_m=rng.choice([5.0, 15.0, 150.0, np.nan], n),
+        )
+        # CAN ~70 Hz with gaps, jitter and samples exactly at the tolerance
+        m = 3000
+        us = np.sort(rng.choice(45_000_000, m, replace=False)).astype("int64")
+        us[:50] = (np.arange(50) * 100_000 + 100_000) - 200_000  # exactly 0.2 s before steps
+        us = np.unique(us)
+        us = us[(us // 1_000_000) % 7 != 3]  # whole seconds without CAN
+        steer = rng.normal(0, 30, len(us))
+        can = pd.DataFrame(
+            {"ts": T0 + pd.to_timedelta(us, unit="us"), "steering_deg": steer, "speed_kmh": 40.0}
+        )
+        store.write("features", drive, df, {})
+        store.write("can", drive, can, {})
+        ft = np.sort(rng.choice(40_000, 900, replace=False))  # ms grid
+        ft = ft[~np.isin((ft // 1000) % 7, (2, 3))] * 1_000  # and 2 s gaps
+        frames = pd.DataFrame(
+            {
+                "ts": T0 + pd.to_timedelta(np.repeat(ft, 2), unit="us"),
+                "camera": ["front", "rear"] * len(ft),
+            }
+        )
+        store.write("frames", drive, frames, {})
+    con = open_store(tmp_path)
+    for view, cond in SCENARIOS.items():
+        a = con.execute(f"select * from {view} order by drive_id, ts").df()
+        b = con.execute(f"select * from samples where {cond} order by drive_id, ts").df()
+        assert len(a) > 20 and a["steering_deg"].notna().any() and a["frame_ts"].notna().any()
+        assert a["can_ts"].isna().any() and a["frame_ts"].isna().any()
+        pd.testing.assert_frame_equal(a, b)
+
+
+def test_object_store_writes_final_key_once_complete(tmp_path, monkeypatch):
+    """Object-store path (no atomic rename): serialised in memory, then one upload."""
+    uri = (tmp_path / "obj").as_uri()
+    store = Store(uri)
+    store.remote.atomic_rename = False  # behave like S3 on a local filesystem
+    gps = pd.DataFrame({"ts": [T0], "lat": [1.0], "lon": [2.0]})
+    store.write("gps", "a", gps, {"fingerprint": "1"})
+    before = _snapshot(tmp_path / "obj")
+    real = pq.write_table
+
+    def half_then_fail(table, where, **kw):
+        real(table, where, **kw)
+        raise OSError(5, "connection reset")
+
+    monkeypatch.setattr(pq, "write_table", half_then_fail)
+    with pytest.raises(StoreError, match="connection reset"):
+        store.write("gps", "a", gps.assign(lat=9.0), {"fingerprint": "2"})
+    monkeypatch.undo()
+    assert _snapshot(tmp_path / "obj") == before
+    assert not [p for p in (tmp_path / "obj").rglob("*") if p.name.endswith(".tmp")]
+    assert store.read("gps", "a")["lat"].tolist() == [1.0]
+    store.record_error("ingest", "a", "x")
+    store.clear_error("ingest", "a")
+    assert store.errors().empty
+
+
+def test_s3_uri_builds_s3_globs():
+    pytest.importorskip("pyarrow._s3fs")
+    from mapfeat.store._remote import RemoteRoot
+    from mapfeat.store.views import _glob
+
+    r = RemoteRoot("s3://bucket/prefix/?region=us-east-1")
+    assert r.fs.type_name == "s3" and not r.atomic_rename
+    assert _glob(r, "features") == "s3://bucket/prefix/features/v1/*/part-0.parquet"
+    assert _glob(r, "errors") == "s3://bucket/prefix/errors/*/*/part-0.parquet"
+    assert r.uri_of("gps/x") == "s3://bucket/prefix/gps/x?region=us-east-1"

@@ -12,7 +12,7 @@ HELP = "copy drive logs (SRC/drives/<id>/gps|can|frames) into the store, validat
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--src", required=True, help="source folder holding drives/<drive_id>/")
-    parser.add_argument("--store", required=True, help="store folder (created if absent)")
+    parser.add_argument("--store", required=True, help="store folder or URI (created if absent)")
     parser.add_argument(
         "--force", action="store_true", help="rewrite drives whose inputs did not change"
     )

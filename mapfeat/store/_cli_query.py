@@ -35,7 +35,9 @@ _PRAGMA = re.compile(r"^\s*pragma\s+([a-z_]+)", re.IGNORECASE)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--store", required=True, help="store folder")
+    parser.add_argument(
+        "--store", required=True, help="store folder or URI (file:///..., s3://bucket/prefix)"
+    )
     parser.add_argument("sql", help="one SQL query (SELECT, WITH, DESCRIBE, SHOW, EXPLAIN)")
     parser.add_argument(
         "--format", choices=("table", "csv", "parquet"), default=None, help="output format"
@@ -103,12 +105,12 @@ def run_query(store: str | os.PathLike[str], sql: str):
             con.close()
 
 
-def _write(tbl, fmt: str, out: Path, store: Path) -> None:
+def _write(tbl, fmt: str, out: Path, store: Path | None) -> None:
     import pyarrow.csv as pacsv
     import pyarrow.parquet as pq
 
     out_abs = out.resolve()
-    if out_abs == store.resolve() or store.resolve() in out_abs.parents:
+    if store is not None and (out_abs == store.resolve() or store.resolve() in out_abs.parents):
         raise QueryError(f"{out}: --out must not be inside the store")
     if not out_abs.parent.is_dir():
         raise QueryError(f"{out}: folder {out_abs.parent} does not exist")
@@ -161,10 +163,27 @@ def _print_table(tbl, max_rows: int) -> None:
     print(f"({n} row{'s' if n != 1 else ''}{more})")
 
 
+def _local_root(store: str) -> Path | None:
+    """The local folder of ``store`` (a path or a ``file://`` URI); None for other URIs."""
+    from mapfeat.store._remote import RemoteRoot, is_uri
+
+    if not is_uri(store):
+        return Path(store)
+    remote = RemoteRoot(store)
+    return Path(remote.base) if remote.is_local else None
+
+
 def run(args: argparse.Namespace) -> int:
-    store = Path(args.store)
-    if not store.is_dir():
-        raise QueryError(f"{store}: store folder not found")
+    from mapfeat.errors import StoreError
+    from mapfeat.store.store import Store
+
+    try:
+        exists = Store(args.store).exists()
+    except StoreError as exc:
+        raise QueryError(str(exc)) from None
+    if not exists:
+        raise QueryError(f"{args.store}: store folder not found")
+    store = args.store
     fmt = args.format or (
         "table" if args.out is None else Path(args.out).suffix.lstrip(".").lower()
     )
@@ -178,6 +197,6 @@ def run(args: argparse.Namespace) -> int:
     if fmt == "table":
         _print_table(tbl, max(1, args.max_rows))
     else:
-        _write(tbl, fmt, Path(args.out), store)
+        _write(tbl, fmt, Path(args.out), _local_root(store))
         print(f"query: {tbl.num_rows} rows -> {args.out}", file=sys.stderr)
     return 0

@@ -10,6 +10,12 @@ A write goes to a hidden temporary file in the partition folder, is flushed and 
 then renamed over the old file (``os.replace``, atomic on POSIX). A job killed at any
 point leaves either the old partition or the new one, never a half-written file that a
 reader would see (readers glob ``part-0.parquet`` only).
+
+The root may also be a URI that pyarrow's filesystems understand (``file:///…``,
+``s3://bucket/prefix``): then every read, listing and write goes through the
+:mod:`pyarrow.fs` filesystem of :func:`pyarrow.fs.FileSystem.from_uri` (see
+:mod:`mapfeat.store._remote` for how writes stay atomic on object stores), ``root`` and
+:meth:`Store.path` are URI strings, and a local path keeps exactly the behaviour above.
 """
 
 from __future__ import annotations
@@ -23,16 +29,18 @@ import os
 import time
 import uuid
 from collections.abc import Mapping
-from pathlib import Path
+from pathlib import Path, PurePosixPath
 from typing import Any
 
 import pandas as pd
 import pyarrow as pa
 import pyarrow.compute as pc
+import pyarrow.fs as pafs
 import pyarrow.parquet as pq
 
 import mapfeat
 from mapfeat.errors import StoreError
+from mapfeat.store._remote import RemoteRoot, is_uri
 from mapfeat.store.layout import (
     DATA_FILE,
     MANIFEST_FILE,
@@ -47,6 +55,8 @@ __all__ = ["Store", "fingerprint", "file_info", "code_version", "MANIFEST_KEY"]
 
 #: Parquet footer key holding a partition's manifest (JSON).
 MANIFEST_KEY = b"mapfeat.manifest"
+#: Relative root: layout helpers applied to it give a partition's key inside the store.
+_REL = PurePosixPath()
 
 _SORT_KEYS: dict[str, list[str]] = {
     "gps": ["ts"],
@@ -178,7 +188,14 @@ class Store:
     Parameters
     ----------
     root
-        Store directory.
+        Store directory, or a URI (``file:///…``, ``s3://bucket/prefix``).
+
+    Attributes
+    ----------
+    root
+        A :class:`~pathlib.Path` for a local store; the URI string for a URI.
+    remote
+        The :class:`~mapfeat.store._remote.RemoteRoot` of a URI store, else ``None``.
 
     Examples
     --------
@@ -189,6 +206,14 @@ class Store:
     """
 
     def __init__(self, root: str | os.PathLike[str]) -> None:
+        #: The filesystem of a store given as a URI (``None`` for a local path).
+        self.remote: RemoteRoot | None = None
+        if is_uri(root):
+            self.remote = RemoteRoot(str(root))
+            self.root: Path | str = self.remote.uri
+            if self.remote.kind("") == pafs.FileType.File:
+                raise StoreError(f"{self.root}: store path exists and is not a directory")
+            return
         self.root = Path(root)
         if self.root.exists() and not self.root.is_dir():
             raise StoreError(f"{self.root}: store path exists and is not a directory")
@@ -196,9 +221,30 @@ class Store:
     def __repr__(self) -> str:
         return f"Store({os.fspath(self.root)!r})"
 
+    @property
+    def uri(self) -> str:
+        """The store root as a URI (``file:///abs/path`` for a local folder)."""
+        if self.remote is not None:
+            return self.remote.uri
+        return Path(os.path.abspath(self.root)).as_uri()
+
+    def exists(self) -> bool:
+        """Whether the store root exists (a folder; for object stores, any key under it)."""
+        if self.remote is not None:
+            return self.remote.exists()
+        return self.root.is_dir()
+
     # ----------------------------------------------------------------------------- paths
-    def path(self, table: str, drive_id: str) -> Path:
-        """Data file of one drive's partition (it may not exist yet)."""
+    def _key(self, table: str, drive_id: str) -> str:
+        return (partition_dir(_REL, table, drive_id) / DATA_FILE).as_posix()
+
+    def path(self, table: str, drive_id: str) -> Path | str:
+        """Data file of one drive's partition (it may not exist yet).
+
+        A :class:`~pathlib.Path` for a local store, a URI string for a store given as a URI.
+        """
+        if self.remote is not None:
+            return self.remote.uri_of(self._key(table, drive_id))
         return partition_dir(self.root, table, drive_id) / DATA_FILE
 
     def drive_ids(self, table: str) -> list[str]:
@@ -206,6 +252,16 @@ class Store:
 
         For ``errors``, the drives with at least one recorded error.
         """
+        if self.remote is not None:
+            key = table_dir(_REL, table).as_posix()
+            depth = 2 if table == "errors" else 1
+            ids = {
+                PurePosixPath(k).parent.name[len("drive_id=") :]
+                for k in self.remote.data_files(key, depth, DATA_FILE)
+                if PurePosixPath(k).parent.name.startswith("drive_id=")
+                and (depth == 1 or PurePosixPath(k).parent.parent.name.startswith("stage="))
+            }
+            return sorted(ids)
         tdir = table_dir(self.root, table)
         if table == "errors":
             ids: set[str] = set()
@@ -248,10 +304,18 @@ class Store:
             columns as pandas nullable integers (``Int64``, ...), rows sorted by ``ts``.
         """
         path = self.path(table, drive_id)
-        if not path.is_file():
+        if self.remote is not None:
+            key = self._key(table, drive_id)
+            if not self.remote.is_file(key):
+                raise StoreError(f"{table}/drive_id={drive_id}: no such partition in {self.root}")
+        elif not path.is_file():
             raise StoreError(f"{table}/drive_id={drive_id}: no such partition in {self.root}")
         try:
-            tbl = pq.read_table(path, columns=columns)
+            if self.remote is not None:
+                with self.remote.open_input(key) as fh:
+                    tbl = pq.read_table(fh, columns=columns)
+            else:
+                tbl = pq.read_table(path, columns=columns)
         except (OSError, pa.ArrowException) as exc:
             raise StoreError(f"{path}: unreadable partition: {exc}") from None
         schema = load_schema(table)
@@ -264,13 +328,29 @@ class Store:
         """Manifest of one partition (from the Parquet footer), or ``None`` if absent."""
         path = self.path(table, drive_id)
         try:
-            meta = pq.read_schema(path).metadata or {}
+            if self.remote is not None:
+                meta = self._remote_schema(self._key(table, drive_id)).metadata or {}
+            else:
+                meta = pq.read_schema(path).metadata or {}
         except FileNotFoundError:
             return None
         except (OSError, pa.ArrowException) as exc:
             raise StoreError(f"{path}: unreadable partition: {exc}") from None
         raw = meta.get(MANIFEST_KEY)
         return json.loads(raw) if raw else {}
+
+    def _remote_schema(self, key: str) -> pa.Schema:
+        assert self.remote is not None
+        try:
+            fh = self.remote.open_input(key)
+        except FileNotFoundError:
+            raise
+        except OSError:
+            if self.remote.kind(key) == pafs.FileType.NotFound:
+                raise FileNotFoundError(key) from None
+            raise
+        with fh:
+            return pq.read_schema(fh)
 
     # ----------------------------------------------------------------------------- write
     def write(
@@ -279,7 +359,7 @@ class Store:
         drive_id: str,
         df: pd.DataFrame | pa.Table,
         manifest: Mapping[str, Any] | None = None,
-    ) -> Path:
+    ) -> Path | str:
         """Validate ``df`` against the table's schema and replace the drive's partition.
 
         Parameters
@@ -298,8 +378,8 @@ class Store:
 
         Returns
         -------
-        pathlib.Path
-            The written data file.
+        pathlib.Path or str
+            The written data file (a URI string for a store given as a URI).
         """
         if table == "errors":
             raise StoreError("write errors with Store.record_error")
@@ -323,6 +403,15 @@ class Store:
         except (TypeError, ValueError) as exc:
             raise StoreError(f"{where}: manifest is not JSON-serialisable: {exc}") from None
         tbl = tbl.replace_schema_metadata({**tbl.schema.metadata, MANIFEST_KEY: text})
+        if self.remote is not None:
+            key = self._key(table, drive_id)
+            self._remote.write_atomic(key, functools.partial(_write_parquet, tbl))
+            try:
+                man = str(PurePosixPath(key).with_name(MANIFEST_FILE))
+                self._remote.write_atomic(man, lambda out: out.write((text + "\n").encode()))
+            except (OSError, StoreError):
+                pass  # the footer copy is authoritative; the sidecar is a convenience
+            return self.remote.uri_of(key)
         pdir = partition_dir(self.root, table, drive_id)
         final = pdir / DATA_FILE
         self._atomic_parquet(tbl, final)
@@ -406,16 +495,19 @@ class Store:
         return bool(man) and fingerprint is not None and man.get("fingerprint") == fingerprint
 
     # ---------------------------------------------------------------------------- errors
-    def _error_path(self, stage: str, drive_id: str) -> Path:
+    def _error_path(self, stage: str, drive_id: str, root: Path | None = None) -> Path:
         validate_stage(stage)
         validate_drive_id(drive_id)
-        return (
-            table_dir(self.root, "errors") / f"stage={stage}" / f"drive_id={drive_id}" / DATA_FILE
-        )
+        base = self.root if root is None else root
+        return table_dir(base, "errors") / f"stage={stage}" / f"drive_id={drive_id}" / DATA_FILE
+
+    @property
+    def _remote(self) -> RemoteRoot:
+        assert self.remote is not None
+        return self.remote
 
     def record_error(self, stage: str, drive_id: str, reason: str) -> None:
         """Record (replace) the failure of ``stage`` for one drive in the ``errors`` table."""
-        path = self._error_path(stage, drive_id)
         reason = " ".join(str(reason).split()) or "unknown error"
         df = pd.DataFrame(
             {
@@ -426,10 +518,21 @@ class Store:
             }
         )
         tbl = conform("errors", _pandas_to_arrow(df, "errors"), where=f"errors/{stage}/{drive_id}")
-        self._atomic_parquet(tbl, path)
+        if self.remote is not None:
+            key = self._error_path(stage, drive_id, _REL).as_posix()
+            self._remote.write_atomic(key, functools.partial(_write_parquet, tbl))
+            return
+        self._atomic_parquet(tbl, self._error_path(stage, drive_id))
 
     def clear_error(self, stage: str, drive_id: str) -> None:
         """Remove the recorded failure of ``stage`` for one drive (no-op when none)."""
+        if self.remote is not None:
+            key = self._error_path(stage, drive_id, _REL)
+            if self._remote.delete(key.as_posix()):
+                for d in (key.parent, key.parent.parent):
+                    if not self._remote.rmdir_if_empty(d.as_posix()):
+                        break
+            return
         path = self._error_path(stage, drive_id)
         try:
             path.unlink()
@@ -443,13 +546,29 @@ class Store:
 
     def errors(self, stage: str | None = None) -> pd.DataFrame:
         """All recorded errors (optionally of one stage) as a DataFrame."""
+        schema = load_schema("errors")
+        if self.remote is not None:
+            want = f"stage={validate_stage(stage)}" if stage else None
+            tbls = []
+            for key in self._remote.data_files(table_dir(_REL, "errors").as_posix(), 2, DATA_FILE):
+                parts = PurePosixPath(key).parts
+                if not parts[-3].startswith("stage=") or (want and parts[-3] != want):
+                    continue
+                with self._remote.open_input(key) as fh:
+                    tbls.append(pq.read_table(fh, schema=schema))
+            if not tbls:
+                return _to_pandas(schema.empty_table(), schema)
+            return _to_pandas(pa.concat_tables(tbls), schema)
         root = table_dir(self.root, "errors")
         files = sorted(root.glob(f"stage={validate_stage(stage) if stage else '*'}/*/{DATA_FILE}"))
-        schema = load_schema("errors")
         if not files:
             return _to_pandas(schema.empty_table(), schema)
         tbl = pa.concat_tables([pq.read_table(f, schema=schema) for f in files])
         return _to_pandas(tbl, schema)
+
+
+def _write_parquet(tbl: pa.Table, sink) -> None:
+    pq.write_table(tbl, sink, compression="zstd", store_schema=True, write_statistics=True)
 
 
 def _pandas_to_arrow(df: pd.DataFrame, where: str) -> pa.Table:

@@ -16,10 +16,14 @@ views ``scenario_a|b|c`` filter ``samples`` (SPEC §8).
 from __future__ import annotations
 
 import os
-from pathlib import Path
+from collections.abc import Sequence
+from pathlib import Path, PurePosixPath
+
+import pyarrow.fs as pafs
 
 from mapfeat.errors import StoreError
-from mapfeat.store.layout import table_dir, table_glob
+from mapfeat.store._remote import RemoteRoot, is_uri
+from mapfeat.store.layout import DATA_FILE, table_dir, table_glob
 from mapfeat.store.schemas import TABLES, duckdb_type, load_schema
 
 __all__ = [
@@ -58,7 +62,11 @@ def _lit(text: str) -> str:
     return "'" + text.replace("'", "''") + "'"
 
 
-def _first_file(root: Path, table: str) -> Path | None:
+def _first_file(root: Path | RemoteRoot, table: str) -> Path | str | None:
+    if isinstance(root, RemoteRoot):
+        key = table_dir(PurePosixPath(), table).as_posix()
+        depth = 2 if table == "errors" else 1
+        return min(root.data_files(key, depth, DATA_FILE), default=None)
     tdir = table_dir(root, table)
     if not tdir.is_dir():
         return None
@@ -66,12 +74,18 @@ def _first_file(root: Path, table: str) -> Path | None:
     return min(tdir.glob(pattern), default=None)
 
 
-def _table_sql(con, root: Path, table: str) -> str:
+def _glob(root: Path | RemoteRoot, table: str) -> str:
+    if isinstance(root, RemoteRoot):
+        return root.engine_path(table_glob(PurePosixPath(), table))
+    return table_glob(root, table)
+
+
+def _table_sql(con, root: Path | RemoteRoot, table: str) -> str:
     schema = load_schema(table)
     if _first_file(root, table) is None:
         cols = ", ".join(f"CAST(NULL AS {duckdb_type(f.type)}) AS {_q(f.name)}" for f in schema)
         return f"SELECT {cols} WHERE false"
-    glob = _lit(table_glob(root, table))
+    glob = _lit(_glob(root, table))
     hive = (
         "{'stage': VARCHAR, 'drive_id': VARCHAR}" if table == "errors" else "{'drive_id': VARCHAR}"
     )
@@ -117,13 +131,18 @@ def create_views(
     con
         A ``duckdb.DuckDBPyConnection``.
     root
-        Store directory.
+        Store directory or URI (``file:///…``, ``s3://…``).
     can_tolerance_s
         Oldest CAN sample (seconds before ``ts``) that ``samples`` still joins.
     frame_tolerance_s
         Oldest frame (seconds before ``ts``) that ``samples`` still joins.
     """
-    root = Path(root).resolve()
+    if isinstance(root, RemoteRoot):
+        pass
+    elif is_uri(root):
+        root = RemoteRoot(str(root))
+    else:
+        root = Path(root).resolve()
     for table in TABLES:
         con.execute(f"CREATE OR REPLACE VIEW {table} AS {_table_sql(con, root, table)}")
     can_us = max(1, int(round(float(can_tolerance_s) * 1e6)))
@@ -151,32 +170,17 @@ def samples_sql(
     The ASOF joins are computed in a sub-query grouped by ``(drive_id, ts)`` and LEFT
     joined back, so a query that uses no CAN/frame column (``count(*)``) needs only the
     ``features`` scan: DuckDB drops a LEFT join on a unique key whose columns are unused.
-    With a condition, the CAN and frame rows are first cut to the tolerance buckets of the
-    selected steps (a hash semi-join), which keeps the ASOF join small; the result is the
-    same as ``SELECT * FROM samples WHERE cond``: every CAN sample within the tolerance
-    of a selected step lies in its bucket or the one before, and a sample farther away is
-    NULLed by the tolerance test anyway. A table without data (``with_can`` /
+    With a condition (the scenario views), CAN and frames are joined in two such
+    sub-queries, each over the selected steps only: CAN by an equi-join of each step with
+    the CAN samples of its tolerance bucket and the one before (``epoch_us // tolerance``),
+    keeping the latest at or before the step (no sort, about twice as fast as an ASOF join
+    here); frames (faster, several cameras) are cut to the same buckets by a hash
+    semi-join and then ASOF-joined. The result is the same as ``SELECT * FROM samples
+    WHERE cond``: every sample within the tolerance of a step lies in its bucket or the one
+    before, and a sample farther away is NULLed by the tolerance test anyway. A table without data (``with_can`` /
     ``with_frames`` false) is not joined at all: its columns are NULL.
     """
     where = f"WHERE {cond}" if cond else ""
-    # Inlined, not a CTE: a CTE (materialised) would stop DuckDB dropping the unused join.
-    g = f"(SELECT drive_id, ts FROM features {where})"
-    if cond:
-        # cut CAN and frames to the tolerance buckets of the selected steps (and the bucket
-        # before each), via a hash semi-join on (drive_id, bucket)
-        can_src = f"""(SELECT c.drive_id, c.ts AS can_ts, c.steering_deg, c.speed_kmh FROM can c
-            SEMI JOIN (SELECT drive_id, unnest([b, b - 1]) AS k
-                       FROM (SELECT drive_id, epoch_us(ts) // {can_us} AS b FROM {g})) kc
-            ON c.drive_id = kc.drive_id AND epoch_us(c.ts) // {can_us} = kc.k)"""
-        frame_src = f"""(SELECT DISTINCT r.drive_id, r.ts AS frame_ts FROM frames r
-            SEMI JOIN (SELECT drive_id, unnest([b, b - 1]) AS k
-                       FROM (SELECT drive_id, epoch_us(ts) // {frame_us} AS b FROM {g})) kf
-            ON r.drive_id = kf.drive_id AND epoch_us(r.ts) // {frame_us} = kf.k)"""
-    else:
-        can_src = "(SELECT drive_id, ts AS can_ts, steering_deg, speed_kmh FROM can)"
-        frame_src = "(SELECT DISTINCT drive_id, ts AS frame_ts FROM frames)"
-    can_ok = f"epoch_us(g.ts) - epoch_us(c.can_ts) <= {can_us}"
-    frame_ok = f"epoch_us(g.ts) - epoch_us(r.frame_ts) <= {frame_us}"
     null_ts = "CAST(NULL AS TIMESTAMP WITH TIME ZONE)"
     if not with_can and not with_frames:
         return f"""
@@ -184,6 +188,14 @@ def samples_sql(
                {null_ts} AS can_ts, {null_ts} AS frame_ts
         FROM features {where}
     """
+    if cond:
+        return _scenario_sql(where, can_us, frame_us, with_can, with_frames)
+    # Inlined, not a CTE: a CTE (materialised) would stop DuckDB dropping the unused join.
+    g = "(SELECT drive_id, ts FROM features)"
+    can_src = "(SELECT drive_id, ts AS can_ts, steering_deg, speed_kmh FROM can)"
+    frame_src = "(SELECT DISTINCT drive_id, ts AS frame_ts FROM frames)"
+    can_ok = f"epoch_us(g.ts) - epoch_us(c.can_ts) <= {can_us}"
+    frame_ok = f"epoch_us(g.ts) - epoch_us(r.frame_ts) <= {frame_us}"
     joins = []
     if with_can:
         cols = f"""any_value(CASE WHEN {can_ok} THEN c.steering_deg END) AS steering_deg,
@@ -204,7 +216,7 @@ def samples_sql(
     join_sql = "\n            ".join(joins)
     return f"""
         SELECT f.*, a.steering_deg, a.speed_kmh, a.can_ts, a.frame_ts
-        FROM (SELECT * FROM features {where}) f
+        FROM features f
         LEFT JOIN (
             SELECT g.drive_id, g.ts,
                    {cols}
@@ -212,6 +224,59 @@ def samples_sql(
             {join_sql}
             GROUP BY g.drive_id, g.ts
         ) a ON f.drive_id = a.drive_id AND f.ts = a.ts
+    """
+
+
+def _scenario_sql(where: str, can_us: int, frame_us: int, with_can: bool, with_frames: bool):
+    """``samples`` restricted by ``where`` (see :func:`samples_sql`)."""
+    null_ts = "CAST(NULL AS TIMESTAMP WITH TIME ZONE)"
+    g = f"(SELECT drive_id, ts FROM features {where})"
+    joins, out = [], []
+    if with_can:
+        # the candidates of a step: CAN samples at or before it in its tolerance bucket or
+        # the one before (an equi-join on (drive_id, bucket)); the latest wins. arg_max_null
+        # keeps a NULL value of the latest sample (as the ASOF join does).
+        bucket = f"epoch_us(ts) // {can_us}"
+        joins.append(f"""LEFT JOIN (
+            SELECT g.drive_id, g.ts,
+                   arg_max_null(c.steering_deg, c.ts) AS steering_deg,
+                   arg_max_null(c.speed_kmh, c.ts) AS speed_kmh,
+                   max(c.ts) AS can_ts
+            FROM (SELECT drive_id, ts, unnest([{bucket}, {bucket} - 1]) AS k FROM {g}) g
+            JOIN (SELECT drive_id, ts, steering_deg, speed_kmh, {bucket} AS k FROM can) c
+              ON c.drive_id = g.drive_id AND c.k = g.k
+             AND c.ts <= g.ts AND epoch_us(g.ts) - epoch_us(c.ts) <= {can_us}
+            GROUP BY g.drive_id, g.ts
+        ) a ON f.drive_id = a.drive_id AND f.ts = a.ts""")
+        out.append("a.steering_deg, a.speed_kmh, a.can_ts")
+    else:
+        out.append(
+            f"CAST(NULL AS DOUBLE) AS steering_deg, CAST(NULL AS DOUBLE) AS speed_kmh, "
+            f"{null_ts} AS can_ts"
+        )
+    if with_frames:
+        # frames come faster and per camera: cut them to the tolerance buckets of the
+        # selected steps (a hash semi-join), then ASOF join
+        frame_src = f"""(SELECT DISTINCT r.drive_id, r.ts AS frame_ts FROM frames r
+            SEMI JOIN (SELECT drive_id, unnest([b, b - 1]) AS k
+                       FROM (SELECT drive_id, epoch_us(ts) // {frame_us} AS b FROM {g})) kf
+            ON r.drive_id = kf.drive_id AND epoch_us(r.ts) // {frame_us} = kf.k)"""
+        frame_ok = f"epoch_us(g.ts) - epoch_us(r.frame_ts) <= {frame_us}"
+        joins.append(f"""LEFT JOIN (
+            SELECT g.drive_id, g.ts,
+                   any_value(CASE WHEN {frame_ok} THEN r.frame_ts END) AS frame_ts
+            FROM {g} g
+            ASOF LEFT JOIN {frame_src} r ON g.drive_id = r.drive_id AND g.ts >= r.frame_ts
+            GROUP BY g.drive_id, g.ts
+        ) b ON f.drive_id = b.drive_id AND f.ts = b.ts""")
+        out.append("b.frame_ts")
+    else:
+        out.append(f"{null_ts} AS frame_ts")
+    join_sql = "\n        ".join(joins)
+    return f"""
+        SELECT f.*, {", ".join(out)}
+        FROM (SELECT * FROM features {where}) f
+        {join_sql}
     """
 
 
@@ -223,13 +288,18 @@ def open_store(
     frame_tolerance_s: float = FRAME_TOLERANCE_S,
     threads: int | None = None,
     temp_directory: str | os.PathLike[str] | None = None,
+    setup_sql: Sequence[str] = (),
 ):
     """Open an in-memory DuckDB connection with the store's views.
 
     Parameters
     ----------
     root
-        Store directory (it may be empty or not exist yet: every view is then empty).
+        Store directory (it may be empty or not exist yet: every view is then empty), or
+        a URI that pyarrow's filesystems understand: ``file:///…`` (read as the local
+        folder) or an object store (``s3://bucket/prefix``: the views read
+        ``s3://bucket/prefix/<table>/*/part-0.parquet`` through DuckDB's ``httpfs``; see
+        ``docs/store.md`` for credentials).
     sandbox
         Restrict the connection's file access to the store directory and lock its
         configuration (what ``mapfeat query`` uses for user SQL).
@@ -239,6 +309,10 @@ def open_store(
         DuckDB worker threads; DuckDB's default (all cores) when ``None``.
     temp_directory
         With ``sandbox``, the only other folder DuckDB may use (to spill big joins).
+    setup_sql
+        Statements run first (e.g. ``CREATE SECRET`` for an object store). For an
+        object-store root the ``httpfs`` extension is loaded and, when no S3 secret
+        exists yet, one is created from the AWS credential chain (best effort).
 
     Returns
     -------
@@ -249,12 +323,22 @@ def open_store(
     """
     import duckdb
 
-    rootp = Path(root)
-    if rootp.exists() and not rootp.is_dir():
-        raise StoreError(f"{rootp}: store path is not a directory")
+    remote = RemoteRoot(str(root)) if is_uri(root) else None
+    if remote is not None:
+        rootp = remote
+        if remote.kind("") == pafs.FileType.File:
+            raise StoreError(f"{remote.uri}: store path is not a directory")
+    else:
+        rootp = Path(root)
+        if rootp.exists() and not rootp.is_dir():
+            raise StoreError(f"{rootp}: store path is not a directory")
     con = duckdb.connect(":memory:")
     try:
         con.execute("SET TimeZone = 'UTC'")
+        for stmt in setup_sql:
+            con.execute(stmt)
+        if remote is not None and not remote.is_local:
+            _object_store_setup(con, remote)
         # read each footer once per connection (views bind the same files several times);
         # DuckDB re-reads a footer whose file changed
         con.execute("SET parquet_metadata_cache = true")
@@ -264,7 +348,10 @@ def open_store(
             con, rootp, can_tolerance_s=can_tolerance_s, frame_tolerance_s=frame_tolerance_s
         )
         if sandbox:
-            allowed = str(rootp.resolve()).rstrip("/") + "/"
+            if remote is not None:
+                allowed = remote.engine_path("").rstrip("/") + "/"
+            else:
+                allowed = str(rootp.resolve()).rstrip("/") + "/"
             dirs = [_lit(allowed)]
             if temp_directory is not None:  # where DuckDB may spill big joins
                 spill = str(Path(temp_directory).resolve())
@@ -275,5 +362,35 @@ def open_store(
             con.execute("SET lock_configuration = true")
     except duckdb.Error as exc:
         con.close()
-        raise StoreError(f"{rootp}: cannot open store views: {str(exc).splitlines()[0]}") from None
+        where = remote.uri if remote is not None else rootp
+        raise StoreError(f"{where}: cannot open store views: {str(exc).splitlines()[0]}") from None
     return con
+
+
+def _object_store_setup(con, remote: RemoteRoot) -> None:
+    """Load ``httpfs``; for S3 without a secret, try one from the AWS credential chain."""
+    import duckdb
+
+    try:
+        con.execute("LOAD httpfs")
+    except duckdb.Error:
+        try:
+            con.execute("INSTALL httpfs")
+            con.execute("LOAD httpfs")
+        except duckdb.Error as exc:
+            raise StoreError(
+                f"{remote.uri}: DuckDB's httpfs extension is needed to query an object store "
+                f"(run INSTALL httpfs once where there is internet access): "
+                f"{str(exc).splitlines()[0]}"
+            ) from None
+    if remote.fs.type_name != "s3":
+        return
+    have = con.execute("SELECT count(*) FROM duckdb_secrets() WHERE type = 's3'").fetchone()[0]
+    if have:
+        return
+    region = getattr(remote.fs, "region", None)
+    extra = f", REGION {_lit(region)}" if region else ""
+    try:
+        con.execute(f"CREATE SECRET mapfeat_s3 (TYPE s3, PROVIDER credential_chain{extra})")
+    except Exception:  # noqa: BLE001 - no aws extension / credentials: DuckDB's defaults
+        pass
