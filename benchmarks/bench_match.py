@@ -34,14 +34,14 @@ DATA = ROOT.parent / "shared" / "data"
 KUB = DATA / "kubicka2015-dev"
 OUT = ROOT / "benchmarks" / "results"
 
-from mapfeat.graph import RoadGraph  # noqa: E402
+from mapfeat.graph.kubicka import kubicka_to_graph  # noqa: E402
 from mapfeat.match import MatchConfig, Matcher  # noqa: E402
-from mapfeat.match.kubicka import kubicka_edges, read_kubicka, route_correct  # noqa: E402
+from mapfeat.match.kubicka import read_kubicka, route_correct  # noqa: E402
 
 
 def _load(name):
     tr = read_kubicka(KUB / name)
-    g = RoadGraph.from_tables(kubicka_edges(tr), add_reverse=False)
+    g = kubicka_to_graph(KUB / name)  # the graph package's reader: edge_id = arc id
     return tr, g
 
 
@@ -124,7 +124,12 @@ def bench_simulated(hz_list=(1.0, 10.0), minutes=8.0, config=None):
 
     from mapfeat.graph import build_graph
     from mapfeat.io import read_gps
-    from mapfeat.match.simeval import reliability, score_simulated_drive
+    from mapfeat.match.simeval import (
+        NODE_TOL_M,
+        projection_floor,
+        reliability,
+        score_simulated_drive,
+    )
     from mapfeat.simulate import SimConfig, simulate
 
     out = {}
@@ -137,20 +142,37 @@ def bench_simulated(hz_list=(1.0, 10.0), minutes=8.0, config=None):
             for d in sorted(os.listdir(Path(tmp) / "drives")):
                 df, _ = read_gps(Path(tmp) / "drives" / d / "gps.csv")
                 res = m.match(df)
-                scores.append(score_simulated_drive(g, res, tmp, d))
+                sc_d = score_simulated_drive(g, res, tmp, d)
+                sc_d["floor"] = projection_floor(g, tmp, d)
+                scores.append(sc_d)
             sc = pd.concat(scores, ignore_index=True)
             known = sc[sc["true_edge"] >= 0]
             mk = known[known["matched"]]
+            bins = [0, 1, 2, 3, 5, 10, 20, np.inf]
+            cut = pd.cut(known["node_dist_m"], bins, include_lowest=True)
+            miss = ~known["correct"]
             out[f"{hz:g}Hz"] = {
                 "fixes": len(sc),
                 "on_true_edge": float(known["correct"].mean()),
+                "on_true_edge_tol": float(known["correct_tol"].mean()),
+                "node_tol_m": NODE_TOL_M,
+                "projection_floor": float(known["floor"].mean()),
+                "by_node_dist": [
+                    {
+                        "bin": str(b),
+                        "fixes": int((cut == b).sum()),
+                        "misses": int((miss & (cut == b)).sum()),
+                    }
+                    for b in cut.cat.categories
+                ],
                 "matched": float(sc["matched"].mean()),
                 "prob_ge_0.9_share": float((mk["prob"] >= 0.9).mean()),
                 "prob_ge_0.9_correct": float(mk["correct"][mk["prob"] >= 0.9].mean()),
                 "reliability": reliability(mk["prob"], mk["correct"]).to_dict("records"),
             }
             print(
-                f"  simulated {hz:g} Hz: on true edge {out[f'{hz:g}Hz']['on_true_edge']:.4f}",
+                f"  simulated {hz:g} Hz: on true edge {out[f'{hz:g}Hz']['on_true_edge']:.4f}"
+                f" (within {NODE_TOL_M:g} m {out[f'{hz:g}Hz']['on_true_edge_tol']:.4f})",
                 flush=True,
             )
     return out
@@ -265,8 +287,12 @@ def main(argv=None) -> int:
         print("simulated drives", flush=True)
         try:
             results["simulated"] = bench_simulated()
-            cen = bench_simulated(config=MatchConfig(thin_centroid=True))
-            results["simulated"].update({f"{k} thin_centroid": v for k, v in cen.items()})
+            old = bench_simulated(
+                config=MatchConfig(smooth_along_route=False, stop_radius_factor=0.0)
+            )
+            results["simulated"].update(
+                {f"{k} (no stop model, no smoothing)": v for k, v in old.items()}
+            )
         except Exception as exc:
             results["simulated"] = {"skipped": f"{type(exc).__name__}: {exc}"}
         print("leuvenmapmatching", flush=True)
@@ -339,10 +365,19 @@ def _markdown(res, periods) -> str:
                 lines.append(f"- {hz}: {v}")
                 continue
             lines.append(
-                f"- {hz}: {v['fixes']} fixes, on the true edge {v['on_true_edge']:.4f}; "
-                f"prob ≥ 0.9 on {v['prob_ge_0.9_share']:.1%} of fixes, of which "
-                f"{v['prob_ge_0.9_correct']:.1%} on the true edge"
+                f"- {hz}: {v['fixes']} fixes, on the true edge **{v['on_true_edge']:.4f}** "
+                f"(strict), {v['on_true_edge_tol']:.4f} within {v['node_tol_m']:g} m along "
+                f"the route; the fixes' own projection onto the true route: "
+                f"{v['projection_floor']:.4f}; prob ≥ 0.9 on {v['prob_ge_0.9_share']:.1%} of "
+                f"fixes, of which {v['prob_ge_0.9_correct']:.1%} on the true edge"
             )
+            lines += [
+                "",
+                "  | true position to the nearest node (m, along the route) | fixes | misses |",
+                "  |---|---|---|",
+            ]
+            for b in v["by_node_dist"]:
+                lines.append(f"  | {b['bin']} | {b['fixes']} | {b['misses']} |")
             lines += [
                 "",
                 "  | prob bin | n | mean prob | fraction correct |",

@@ -131,7 +131,8 @@ def test_straight_road_noisy_fixes(straight):
     y = rng.normal(0, 4.0, len(x))
     xs = x + rng.normal(0, 4.0, len(x))
     tr = make_trace(xs, y)
-    res = match_trace(straight, tr, MatchConfig(thin_factor=0))  # every fix in the HMM
+    # every fix in the HMM, each at its own candidate (no along-route smoothing)
+    res = match_trace(straight, tr, MatchConfig(thin_factor=0, smooth_along_route=False))
     east = edge_of(straight, 0, 1)
     m = res.matched
     assert (m["edge_id"] == east).all()
@@ -141,6 +142,12 @@ def test_straight_road_noisy_fixes(straight):
     x0, y0 = straight.node_xy[0]
     np.testing.assert_allclose(m["offset_m"], px - x0, atol=0.05)
     np.testing.assert_allclose(m["dist_m"], np.abs(py - y0), atol=0.05)
+    # default: the along-route fit is monotone and nearer the truth than the projections
+    sm = match_trace(straight, tr, MatchConfig(thin_factor=0)).matched
+    assert (sm["edge_id"] == east).all() and (np.diff(sm["offset_m"]) >= -1e-9).all()
+    truth = straight.to_xy(*lonlat(x, np.zeros(len(x))))[0] - x0
+    raw_err = np.abs(px - x0 - truth).mean()
+    assert np.abs(sm["offset_m"] - truth).mean() < 0.8 * raw_err
     assert (m["segment"] == 0).all() and m["segment"].dtype == np.int32
     assert m["prob"].between(0, 1).all() and m["prob"].median() > 0.9
     # snap positions lie on the road (y = 0)
@@ -327,10 +334,11 @@ KUBICKA_FLOORS = {
 @pytest.mark.shared
 @pytest.mark.parametrize("name", sorted(KUBICKA_FLOORS))
 def test_kubicka_route_accuracy(shared_data, name):
-    from mapfeat.match.kubicka import kubicka_edges, read_kubicka, route_correct
+    from mapfeat.graph.kubicka import kubicka_to_graph
+    from mapfeat.match.kubicka import read_kubicka, route_correct
 
     track = read_kubicka(shared_data / "kubicka2015-dev" / name)
-    graph = RoadGraph.from_tables(kubicka_edges(track), add_reverse=False)
+    graph = kubicka_to_graph(shared_data / "kubicka2015-dev" / name)
     assert (graph.edge_id == np.arange(len(track.arcs))).all()  # arc ids kept
     res = match_trace(graph, track.trace)
     assert len(res.matched) == len(track.trace)
@@ -495,7 +503,13 @@ def test_simulated_drive_accuracy_and_calibration(tmp_path):
     sc = score_simulated_drive(graph, res, tmp_path, drive)
     known = sc[sc["true_edge"] >= 0]
     assert len(known) > 0.95 * len(sc)
-    assert known["correct"].mean() >= 0.85  # the misses are at junctions (docs/match.md)
+    # strict (edge at the true along-route position); the remaining misses are within a
+    # few metres of a node, below the GPS noise (docs/match.md, "Simulated drives")
+    # (this 4-minute drive: 0.92 strict, 0.96 within 3 m; it starts on a two-way road
+    # in the direction the first fixes cannot tell, and stops at a junction)
+    assert known["correct"].mean() >= 0.90
+    assert known["correct_tol"].mean() >= 0.95
+    assert (known["correct"] | (known["node_dist_m"] <= 10)).mean() >= 0.995
     sure = known[known["matched"] & (known["prob"] >= 0.9)]
     assert len(sure) > 0.5 * len(known) and sure["correct"].mean() >= 0.9
 
@@ -521,3 +535,101 @@ def test_isolated_outlier_does_not_break_the_segment():
     assert res.route["edge_id"].tolist() == [edge_of(g, 0, 1)]
     broken = match_trace(g, tr, MatchConfig(outlier_skip=False))
     assert broken.matched["segment"].max() == 2
+
+
+def _stop_trace(hz, rng, stand_x=94.0, stand_s=20.0, v=10.0):
+    """Drive east along y=0 at v m/s to x=stand_x, stand stand_s seconds, then go on."""
+    t1 = stand_x / v
+    T = t1 + stand_s + (200 - stand_x) / v
+    t = np.arange(0, T, 1.0 / hz)
+    x = np.where(
+        t < t1, v * t, np.where(t < t1 + stand_s, stand_x, stand_x + v * (t - t1 - stand_s))
+    )
+    return t, x + rng.normal(0, 2.5, len(t)), rng.normal(0, 2.5, len(t)), x
+
+
+def test_stop_before_a_junction_stays_on_the_approach_edge():
+    # two-way east-west road 0-100-200 crossed by a two-way north-south road at x=100;
+    # the car stands 6 m before the junction for 40 s at 10 Hz (jitter 2.5 m, a 3 m
+    # receiver bias towards the junction, four 30 m multipath jumps). The stop must be
+    # one HMM observation: without the stop model the jitter steps "drive" loops
+    # through the junction (route 0, 3, 7, 4, 0, 3, 7, 4, 0, 1 with this seed).
+    g = make_graph(
+        [
+            (0, 0, 1, [(0, 0), (100, 0)], False),
+            (1, 1, 2, [(100, 0), (200, 0)], False),
+            (2, 3, 1, [(100, -100), (100, 0)], False),
+            (3, 1, 4, [(100, 0), (100, 100)], False),
+        ]
+    )
+    rng = np.random.default_rng(2)
+    t, xs, ys, xt = _stop_trace(10.0, rng, stand_s=40.0)
+    xs = xs + 3.0
+    jump = rng.choice(np.flatnonzero(xt == 94.0), 4, replace=False)
+    ang = rng.uniform(0, 2 * np.pi, 4)
+    xs[jump] += 30 * np.cos(ang)
+    ys[jump] += 30 * np.sin(ang)
+    tr = make_trace(xs, ys, t=t)
+    res = match_trace(g, tr)
+    m = res.matched
+    standing = (xt == 94.0) & (t > 10.5) & (t < 49.0)
+    assert (m["edge_id"][standing] == edge_of(g, 0, 1)).mean() >= 0.95
+    assert res.route["edge_id"].tolist() == [edge_of(g, 0, 1), edge_of(g, 1, 2)]
+    # positions never run backwards along the route within a segment
+    s = np.where(m["edge_id"] == edge_of(g, 0, 1), 0.0, 100.0) + m["offset_m"]
+    assert (np.diff(s.to_numpy()) >= -1e-6).all()
+    old = match_trace(g, tr, MatchConfig(stop_radius_factor=0.0))
+    assert len(old.route) > 2  # the jitter loops the stop model removes
+
+
+def test_smoothing_can_be_switched_off():
+    g = make_graph([(0, 0, 1, [(0, 0), (1000, 0)], True)])
+    rng = np.random.default_rng(1)
+    t, xs, ys, _ = _stop_trace(10.0, rng)
+    tr = make_trace(xs, ys, t=t)
+    on = match_trace(g, tr).matched["offset_m"].to_numpy()
+    off = (
+        match_trace(g, tr, MatchConfig(smooth_along_route=False, stop_radius_factor=0.0))
+        .matched["offset_m"]
+        .to_numpy()
+    )
+    assert (np.diff(on) >= -1e-6).all()  # monotone along the route
+    assert np.isfinite(off).all() and not np.allclose(on, off)
+    with pytest.raises(ConfigError):
+        MatchConfig(smooth_along_route=1)
+
+
+def test_cli_ray_address_goes_with_ray_and_reaches_the_engine(tmp_path, capsys, monkeypatch):
+    from mapfeat.cli import main
+
+    rc = main(
+        ["match", "--graph", str(tmp_path), "--store", str(tmp_path), "--ray-address", "auto"]
+    )
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2 and "--ray-address goes with --engine ray" in err[-1]
+    # match_store hands the address on to the engine
+    import mapfeat.engine
+    import mapfeat.match.store_job as sj
+
+    seen = {}
+
+    def fake_run_drives(task, drives, make_state, **kw):
+        seen.update(kw)
+        return [{"drive_id": d, "status": "ok"} for d in drives]
+
+    monkeypatch.setattr(mapfeat.engine, "run_drives", fake_run_drives)
+    monkeypatch.setattr(sj, "graph_digest", lambda d: "x")
+
+    class FakeStore:
+        def __init__(self, root):
+            pass
+
+        def drive_ids(self, table):
+            return ["d1"]
+
+    import mapfeat.store
+
+    monkeypatch.setattr(mapfeat.store, "Store", FakeStore)
+    rows = sj.match_store(tmp_path, tmp_path, engine="ray", ray_address="ray://h:10001")
+    assert rows == [{"drive_id": "d1", "status": "ok"}]
+    assert seen["ray_address"] == "ray://h:10001" and seen["engine"] == "ray"

@@ -38,7 +38,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--engine", choices=("local", "ray"), default="local", help="batch engine")
     parser.add_argument(
-        "--workers", type=int, metavar="N", help="worker processes (default: cores)"
+        "--workers",
+        type=int,
+        metavar="N",
+        help="worker processes (default: cores); with --engine ray, the number of Ray actors "
+        "(default: the cluster's CPUs)",
+    )
+    parser.add_argument(
+        "--ray-address",
+        metavar="ADDR",
+        help="with --engine ray: the Ray cluster (ray://HOST:10001, HOST:6379 or auto); "
+        "default $RAY_ADDRESS, else a local Ray is started",
     )
     parser.add_argument("--force", action="store_true", help="re-match drives that are current")
     parser.add_argument(
@@ -155,6 +165,8 @@ def run(args: argparse.Namespace) -> int:
             raise InputError("--drives: no drive id given")
     if args.workers is not None and args.workers < 1:
         raise InputError(f"--workers must be >= 1, got {args.workers}")
+    if args.ray_address and args.engine != "ray":
+        raise InputError("--ray-address goes with --engine ray")
     rows = match_store(
         args.store,
         args.graph,
@@ -163,6 +175,7 @@ def run(args: argparse.Namespace) -> int:
         engine=args.engine,
         workers=args.workers,
         force=args.force,
+        ray_address=args.ray_address,
     )
     counts = {s: sum(r.get("status") == s for r in rows) for s in ("ok", "skipped", "error")}
     print(

@@ -63,6 +63,11 @@ class MatchConfig:
         A kept fix that no route reaches from its neighbour while the fixes either side
         of it reach each other is dropped from the HMM as an outlier (it is placed on
         the route afterwards, like a thinned fix) rather than breaking the segment.
+    spike_max_dt_s
+        A kept fix whose legs to both neighbouring steps exceed 4σ_z and point the same
+        way (within 45°), with the neighbours at most this many seconds apart, is a GPS
+        spike: left out of the HMM like an outlier (0, the default, disables; see
+        docs/match.md for the measurement).
     max_gap_s
         A time gap longer than this starts a new segment.
     breakage_distance_m
@@ -73,10 +78,32 @@ class MatchConfig:
     thin_centroid
         The HMM observes each kept fix's cluster (it and the fixes thinned after it)
         by its centroid at its mean time, instead of the kept fix itself.
+    stop_radius_factor, stop_window_s, stop_min_fixes
+        A fix where the mean positions of the fixes in the ``stop_window_s`` before and
+        after it (each window holding at least ``stop_min_fixes`` fixes, so: dense
+        traces; at 1 Hz with the defaults the model is off) lie within ``stop_radius_factor`` × σ_z of each other is standing; a
+        run of standing fixes (within ``thin_factor`` × σ_z of its running centroid) is
+        one stop, observed once by the HMM at its centroid and mean time, so that a
+        stop's jitter never becomes HMM steps that "drive" onto a side road (0
+        disables).
     interpolate_min_speed_mps
         A thinned fix between two kept fixes that moved at least this fast along the
         route is placed by constant-speed interpolation along the route; otherwise
         (standing still) at its nearest candidate on the route between them.
+    smooth_along_route
+        After decoding, place every fix (kept or thinned) by a monotone fit along the
+        matched route: each fix's own nearest point on the route near its kept
+        neighbours, then isotonic (non-decreasing in time) regression per segment, so
+        a stop's fixes share the stop's averaged position and a fix never runs ahead
+        of the next one. Off: the kept fixes keep their HMM candidate and thinned fixes
+        are placed by ``interpolate_min_speed_mps`` (the older rule).
+    smooth_accel_psd
+        Before the monotone fit, the fixes' along-route distances are smoothed with a
+        random-acceleration prior of this spectral density (m²/s³; smaller: smoother;
+        0 disables), which averages the white part of the GPS noise along the road.
+    smooth_window_m
+        How far (m along the route) beyond its kept neighbours a fix's own projection
+        may lie in the monotone fit.
     window
         Number of HMM steps per batched shortest-path search (a tuning knob).
     """
@@ -98,11 +125,18 @@ class MatchConfig:
     uturn_penalty_m: float = 40.0
     rescue_slack_m: float = 0.0
     outlier_skip: bool = True
+    spike_max_dt_s: float = 0.0
     max_gap_s: float = 180.0
     breakage_distance_m: float = 2000.0
     thin_factor: float = 2.0
     thin_centroid: bool = False
+    stop_radius_factor: float = 1.5
+    stop_window_s: float = 3.0
+    stop_min_fixes: int = 6
     interpolate_min_speed_mps: float = 1.0
+    smooth_along_route: bool = True
+    smooth_accel_psd: float = 10.0
+    smooth_window_m: float = 15.0
     window: int = 48
 
     def __post_init__(self) -> None:
@@ -112,7 +146,7 @@ class MatchConfig:
                 if f.name in ("sigma_z", "beta"):
                     continue
                 raise ConfigError(f"MatchConfig.{f.name} must not be None")
-            if f.name in ("outlier_skip", "thin_centroid"):
+            if f.name in ("outlier_skip", "thin_centroid", "smooth_along_route"):
                 if not isinstance(v, bool):
                     raise ConfigError(f"MatchConfig.{f.name} must be a bool, got {v!r}")
                 continue

@@ -6,6 +6,10 @@ Each track folder ``N/`` holds tab-separated ``N.nodes`` (lon, lat; node id = li
 arc ids, as the shared data README defines it: arcs with identical endpoint coordinates
 count as one arc, an arc repeated back to back in the matched path is one traversal, and
 both routes are multisets (loops count).
+
+The road graph of a track comes from the graph package
+(``mapfeat.graph.kubicka.kubicka_to_graph``: one directed edge per arc, ``edge_id`` =
+arc id); this module reads the trace and the true route and scores a match.
 """
 
 from __future__ import annotations
@@ -19,7 +23,7 @@ import pandas as pd
 
 from mapfeat.errors import InputError
 
-__all__ = ["KubickaTrack", "read_kubicka", "kubicka_edges", "route_correct", "haversine_m"]
+__all__ = ["KubickaTrack", "read_kubicka", "route_correct", "haversine_m"]
 
 _R = 6371008.8
 
@@ -83,52 +87,6 @@ def read_kubicka(folder: str | Path) -> KubickaTrack:
     ts = pd.to_datetime(np.round(tr[:, 2] * 1e6).astype(np.int64), unit="us", utc=True)
     trace = pd.DataFrame({"ts": ts, "lat": tr[:, 1], "lon": tr[:, 0]})
     return KubickaTrack(name, nodes, arcs, trace, route)
-
-
-def kubicka_edges(track: KubickaTrack, merge_nodes: bool = True) -> pd.DataFrame:
-    """The track's arcs as an edges table (SPEC §4 columns, ``edge_id`` = arc id).
-
-    Parameters
-    ----------
-    track
-        A track from :func:`read_kubicka`.
-    merge_nodes
-        Give nodes with identical coordinates one id (the lowest). The dataset repeats
-        some nodes at exactly the same position without connecting them, which would
-        cut the road network there; arc ids are unchanged.
-
-    Returns
-    -------
-    pandas.DataFrame
-        ``edge_id``, ``u``, ``v``, ``length_m``, ``highway`` (``"unclassified"``),
-        ``oneway`` (True: every arc is one direction), ``maxspeed_kmh`` (NaN),
-        ``osm_way_id`` (NA), ``geometry`` (shapely LineStrings, WGS84).
-    """
-    import shapely
-
-    a = track.arcs
-    if merge_nodes and len(track.nodes):
-        key = np.ascontiguousarray(track.nodes).view(np.dtype((np.void, 16))).ravel()
-        _, first, inv = np.unique(key, return_index=True, return_inverse=True)
-        canon = first[inv.ravel()]
-        a = canon[a]
-    p = track.nodes[a[:, 0]]
-    q = track.nodes[a[:, 1]]
-    coords = np.stack([p, q], axis=1)
-    geom = shapely.linestrings(coords)
-    return pd.DataFrame(
-        {
-            "edge_id": np.arange(len(a), dtype=np.int64),
-            "u": a[:, 0].astype(np.int64),
-            "v": a[:, 1].astype(np.int64),
-            "length_m": haversine_m(p[:, 0], p[:, 1], q[:, 0], q[:, 1]),
-            "highway": "unclassified",
-            "oneway": True,
-            "maxspeed_kmh": np.full(len(a), np.nan),
-            "osm_way_id": pd.array([pd.NA] * len(a), dtype="Int64"),
-            "geometry": geom,
-        }
-    )
 
 
 def haversine_m(lon1, lat1, lon2, lat2) -> np.ndarray:

@@ -20,7 +20,7 @@ __all__ = ["match_store", "STAGE", "MATCH_CODE"]
 #: Stage name of this job in the store's ``errors`` table.
 STAGE = "match"
 #: Version of the matcher's output semantics, part of every fingerprint.
-MATCH_CODE = "match-v1"
+MATCH_CODE = "match-v2"  # v2: stop model, along-route placement
 
 
 def graph_digest(graph_dir: str | Path) -> dict:
@@ -147,6 +147,7 @@ def match_store(
     engine: str = "local",
     workers: int | None = None,
     force: bool = False,
+    ray_address: str | None = None,
 ) -> list[dict]:
     """Map-match every drive's GPS trace in a store (idempotent, failures recorded).
 
@@ -166,6 +167,9 @@ def match_store(
         Worker processes; default the core count.
     force
         Re-match drives whose outputs are current.
+    ray_address
+        With ``engine="ray"``: the Ray cluster (passed to ``run_drives``); default
+        ``$RAY_ADDRESS``, else a local Ray is started.
 
     Returns
     -------
@@ -201,4 +205,12 @@ def match_store(
     )
     if not drives:
         return []
-    return run_drives(_match_task, drives, make_state, workers=workers, engine=engine, desc="match")
+    return run_drives(
+        _match_task,
+        drives,
+        make_state,
+        workers=workers,
+        engine=engine,
+        desc="match",
+        ray_address=ray_address,
+    )

@@ -160,16 +160,40 @@ class Matcher:
         gap_after = np.zeros(len(with_c), dtype=bool)
         gap_after[:-1] = np.diff(raw_gaps[with_c]) > 0
         kept = _thin(with_c, x, y, cfg.thin_factor * sigma, gap_after)
+        merged = np.zeros(len(kept), dtype=bool)
+        if cfg.stop_radius_factor > 0 and cfg.stop_window_s > 0 and len(kept) > 2:
+            still, mx, my = _standing(
+                t_s[with_c],
+                x[with_c],
+                y[with_c],
+                cfg.stop_window_s,
+                cfg.stop_radius_factor * sigma,
+                int(cfg.stop_min_fixes),
+            )
+            if still.any():
+                kept, merged = _thin(
+                    with_c, x, y, cfg.thin_factor * sigma, gap_after, still=(still, mx, my)
+                )
         nk = len(kept)
-        # the HMM observation of each kept step: the fix itself, or (thin_centroid) the
-        # centroid and mean time of its cluster (the kept fix and those thinned after it)
-        if nk and cfg.thin_centroid:
+        # the HMM observation of each kept step: the fix itself, or the centroid and mean
+        # time of its cluster (the kept fix and those thinned after it) where the
+        # cluster is a stop (merged) or with thin_centroid
+        if nk and (cfg.thin_centroid or merged.any()):
             label = np.searchsorted(kept, with_c, side="right") - 1
             ccount = np.bincount(label, minlength=nk)
             hx = np.bincount(label, weights=x[with_c], minlength=nk) / ccount
             hy = np.bincount(label, weights=y[with_c], minlength=nk) / ccount
             ht = np.bincount(label, weights=t_s[with_c], minlength=nk) / ccount
-            single = ccount == 1
+            single = ccount == 1 if cfg.thin_centroid else ~merged
+            if merged.any():  # a stop: its median position (robust to GPS outliers)
+                bounds = np.searchsorted(with_c, np.r_[kept, with_c[-1] + 1])
+                for j in np.flatnonzero(merged).tolist():
+                    pts = with_c[bounds[j] : bounds[j + 1]]
+                    hx[j] = np.median(x[pts])
+                    hy[j] = np.median(y[pts])
+            hx = np.where(single, x[kept], hx)
+            hy = np.where(single, y[kept], hy)
+            ht = np.where(single, t_s[kept], ht)
         else:
             hx, hy, ht = x[kept], y[kept], t_s[kept]
             single = np.ones(nk, dtype=bool)
@@ -299,6 +323,11 @@ class Matcher:
             # route afterwards, like a thinned fix) instead of breaking the segment twice
             stuck = np.flatnonzero(~forced & ~np.isfinite(best))
             out = self._outliers(stuck, kept, CE, CO, forced, hx, hy, ht, sigma)
+            if cfg.spike_max_dt_s > 0:
+                spk = _spikes(hx, hy, ht, forced, 4.0 * sigma, cfg.spike_max_dt_s)
+                # a stop's step and its neighbours are observed as a whole: not spikes
+                spk = spk[single[spk] & single[spk - 1] & single[spk + 1]]
+                out = np.union1d(out, spk)
             if not len(out):
                 break
             outliers_total += len(out)
@@ -334,55 +363,84 @@ class Matcher:
         fix_prob = np.full(m, np.nan)
         fix_prob[kept] = prob
         thinned = np.setdiff1d(np.flatnonzero(has), kept, assume_unique=True)
-        if len(thinned):
-            # nearest candidate on the route between the kept neighbours, else stay
-            pick, prev = self._assign_thinned(
-                thinned, kept, seg, route_pos, routes, c_edge, c_dist, first
-            )
-            fix_seg[thinned] = seg[prev]
-            fix_prob[thinned] = prob[prev]
-            got = pick >= 0
-            f, c = thinned[got], pick[got]
-            f_e[f], f_o[f], f_px[f], f_py[f], f_d[f] = (
-                c_edge[c],
-                c_off[c],
-                c_px[c],
-                c_py[c],
-                c_dist[c],
-            )
-            f, src = thinned[~got], kept[prev[~got]]
-            f_e[f], f_o[f], f_px[f], f_py[f] = f_e[src], f_o[src], f_px[src], f_py[src]
-            f_d[f] = np.hypot(x[f] - f_px[f], y[f] - f_py[f])
-        # fixes placed by time along the route: the thinned ones, and with
-        # thin_centroid also the kept fixes of clusters (their step is the centroid)
-        place = np.union1d(thinned, kept[~single])
-        if len(place):
+        if cfg.smooth_along_route:
+            if len(thinned):
+                a = np.clip(np.searchsorted(kept, thinned) - 1, 0, nk - 1)
+                b = np.minimum(a + 1, nk - 1)
+                b = np.where(seg[b] == seg[a], b, a)
+                fix_seg[thinned] = seg[a]
+                fix_prob[thinned] = np.minimum(prob[a], prob[b])
             mid_chosen = (
                 uturn_mid[np.arange(nk - 1), state[:-1], state[1:]]
                 if nk > 1
                 else np.zeros(0, dtype=bool)
             )
-            st = (k_edge[ck], k_off[ck], k_px[ck], k_py[ck])
-            self._interpolate_thinned(
-                place,
+            self._smooth_along_route(
+                np.flatnonzero(has),
+                kept,
                 ht,
-                st,
                 seg,
+                mid_chosen,
                 route_pos,
                 routes,
                 ch_off,
-                mid_chosen,
                 t_s,
                 x,
                 y,
-                prob,
-                fix_prob,
-                f_e,
-                f_o,
-                f_px,
-                f_py,
-                f_d,
+                (c_edge, c_off, c_dist, first),
+                sigma,
+                (f_e, f_o, f_px, f_py, f_d),
             )
+        else:
+            if len(thinned):
+                # nearest candidate on the route between the kept neighbours, else stay
+                pick, prev = self._assign_thinned(
+                    thinned, kept, seg, route_pos, routes, c_edge, c_dist, first
+                )
+                fix_seg[thinned] = seg[prev]
+                fix_prob[thinned] = prob[prev]
+                got = pick >= 0
+                f, c = thinned[got], pick[got]
+                f_e[f], f_o[f], f_px[f], f_py[f], f_d[f] = (
+                    c_edge[c],
+                    c_off[c],
+                    c_px[c],
+                    c_py[c],
+                    c_dist[c],
+                )
+                f, src = thinned[~got], kept[prev[~got]]
+                f_e[f], f_o[f], f_px[f], f_py[f] = f_e[src], f_o[src], f_px[src], f_py[src]
+                f_d[f] = np.hypot(x[f] - f_px[f], y[f] - f_py[f])
+            # fixes placed by time along the route: the thinned ones, and with
+            # thin_centroid also the kept fixes of clusters (their step is the centroid)
+            place = np.union1d(thinned, kept[~single])
+            if len(place):
+                mid_chosen = (
+                    uturn_mid[np.arange(nk - 1), state[:-1], state[1:]]
+                    if nk > 1
+                    else np.zeros(0, dtype=bool)
+                )
+                st = (k_edge[ck], k_off[ck], k_px[ck], k_py[ck])
+                self._interpolate_thinned(
+                    place,
+                    ht,
+                    st,
+                    seg,
+                    route_pos,
+                    routes,
+                    ch_off,
+                    mid_chosen,
+                    t_s,
+                    x,
+                    y,
+                    prob,
+                    fix_prob,
+                    f_e,
+                    f_o,
+                    f_px,
+                    f_py,
+                    f_d,
+                )
         matched = self._matched_frame(
             trace, n, ts_us, vidx, f_e, f_o, f_px, f_py, f_d, fix_seg, fix_prob
         )
@@ -547,6 +605,120 @@ class Matcher:
             pos[i] = len(cur) - 1
         routes.append(cur)
         return routes, pos
+
+    def _smooth_along_route(
+        self,
+        fixes,
+        kept,
+        ht,
+        seg,
+        mid_chosen,
+        route_pos,
+        routes,
+        ch_off,
+        t_s,
+        x,
+        y,
+        cands,
+        sigma,
+        out,
+    ) -> None:
+        """Place ``fixes`` (time order, kept and thinned) on the matched route by a
+        monotone fit (in place into ``out`` = ``(f_e, f_o, f_px, f_py, f_d)``).
+
+        Each fix is observed at its own nearest candidate on the route between its kept
+        neighbours (widened by ``smooth_window_m``); a fix without one at the
+        constant-speed position in time between them, with a negligible weight; a fix
+        farther than 3σ from the route with a small weight (an outlier). The fit is the
+        isotonic regression (pool-adjacent-violators) of those along-route distances
+        per segment: standing fixes pool into the stop's mean, and no fix is placed
+        behind the one before it. A mid-edge U-turn cuts the fit (the route's edge
+        sequence there holds a stretch that is not driven): fixes between its two
+        steps stay near the step before it."""
+        from scipy.optimize import isotonic_regression
+
+        c_edge, c_off, c_dist, first = cands
+        f_e, f_o, f_px, f_py, f_d = out
+        L = self.edge_len
+        nk = len(kept)
+        allr = np.concatenate([np.asarray(r, dtype=np.int64) for r in routes])
+        nr = len(allr)
+        base = np.zeros(len(routes) + 1, dtype=np.int64)
+        np.cumsum([len(r) for r in routes], out=base[1:])
+        cum = np.zeros(nr + 1)
+        np.cumsum(L[allr], out=cum[1:])
+        s_k = cum[base[seg] + route_pos] + ch_off
+        a = np.clip(np.searchsorted(kept, fixes, side="right") - 1, 0, nk - 1)
+        b = np.minimum(a + 1, nk - 1)
+        b = np.where(seg[b] == seg[a], b, a)
+        sg = seg[a]
+        r0, r1 = base[sg], base[sg + 1] - 1
+        # pieces of the fit: segments, cut at mid-edge U-turns
+        umid = np.zeros(nk, dtype=np.int64)
+        if nk > 1:
+            np.cumsum(mid_chosen, out=umid[1:])
+            turn = mid_chosen[np.minimum(a, nk - 2)] & (b > a)
+            b = np.where(turn, a, b)
+        piece = sg * (int(umid[-1]) + 1) + umid[a]
+        w = self.config.smooth_window_m
+        lo = np.minimum(s_k[a], s_k[b]) - w
+        hi = np.maximum(s_k[a], s_k[b]) + w
+        rlo = np.clip(np.searchsorted(cum, lo, side="right") - 1, r0, r1)
+        rhi = np.clip(np.searchsorted(cum, hi, side="right") - 1, r0, r1)
+        # default observation: constant speed in time between the kept neighbours
+        dtk = ht[b] - ht[a]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            frac = np.where(dtk > 0, np.clip((t_s[fixes] - ht[a]) / dtk, 0.0, 1.0), 0.0)
+        obs = s_k[a] + frac * (s_k[b] - s_k[a])
+        wgt = np.full(len(fixes), 1e-3)
+        # each fix's candidates whose edge is on the route within [rlo, rhi]
+        nc = first[fixes + 1] - first[fixes]
+        tot = int(nc.sum())
+        if tot:
+            cf = np.repeat(np.arange(len(fixes)), nc)
+            cidx = np.repeat(first[fixes] - (np.cumsum(nc) - nc), nc) + np.arange(tot)
+            ce = c_edge[cidx]
+            big = np.int64(nr + 1)
+            okey = np.sort(allr * big + np.arange(nr, dtype=np.int64))
+            p = np.searchsorted(okey, ce * big + rlo[cf])
+            pc = np.minimum(p, nr - 1)
+            hit = (p < nr) & (okey[pc] // big == ce) & (okey[pc] % big <= rhi[cf])
+            hc = np.flatnonzero(hit)
+            if len(hc):
+                # candidates come sorted by distance per fix: the first hit is the nearest
+                _, fi = np.unique(cf[hc], return_index=True)
+                sel = hc[fi]
+                row = cf[sel]
+                obs[row] = cum[okey[pc[sel]] % big] + c_off[cidx[sel]]
+                wgt[row] = np.where(c_dist[cidx[sel]] <= 3.0 * sigma, 1.0, 0.05)
+        # a kept fix is observed where the HMM put it
+        is_kept = kept[a] == fixes
+        obs[is_kept] = s_k[a[is_kept]]
+        wgt[is_kept] = np.maximum(wgt[is_kept], 1.0)
+        fit = obs.copy()
+        cuts = np.r_[0, np.flatnonzero(np.diff(piece)) + 1, len(obs)]
+        q = self.config.smooth_accel_psd
+        for i0, i1 in zip(cuts[:-1].tolist(), cuts[1:].tolist(), strict=True):
+            if i1 - i0 > 1:
+                y_ = obs[i0:i1]
+                ti = t_s[fixes[i0:i1]]
+                if q > 0 and i1 - i0 > 3 and (np.diff(ti) > 0).all():
+                    y_ = _whittaker(ti, y_, wgt[i0:i1] / (sigma * sigma), q)
+                fit[i0:i1] = isotonic_regression(y_, weights=wgt[i0:i1]).x
+                # the ends stay where the HMM put them at most (so the route's first
+                # and last edges hold a fix; lowering the first / raising the last
+                # keeps the fit monotone)
+                fit[i0] = min(fit[i0], obs[i0])
+                fit[i1 - 1] = max(fit[i1 - 1], obs[i1 - 1])
+        k = np.clip(np.searchsorted(cum, fit, side="left") - 1, r0, r1)  # a node: edge in
+        e = allr[k]
+        off = np.clip(fit - cum[k], 0.0, L[e])
+        px, py, _ = self.graph.interpolate(e, off)
+        f_e[fixes] = e
+        f_o[fixes] = off
+        f_px[fixes] = px
+        f_py[fixes] = py
+        f_d[fixes] = np.hypot(x[fixes] - px, y[fixes] - py)
 
     def _assign_thinned(
         self, thinned, kept, seg, route_pos, routes, c_edge, c_dist, first
@@ -720,26 +892,148 @@ def _to_datetime(col: pd.Series) -> pd.Series:
     return ts.dt.as_unit("us").reset_index(drop=True)
 
 
-def _thin(cand_pts: np.ndarray, x, y, min_dist: float, gap_after: np.ndarray) -> np.ndarray:
+def _thin(cand_pts: np.ndarray, x, y, min_dist: float, gap_after: np.ndarray, still=None):
     """Keep the first and last fix, both fixes around a time gap, and every fix farther
-    than ``min_dist`` from the last kept one."""
+    than ``min_dist`` from the last kept one.
+
+    With ``still`` (from :func:`_standing`: whether the car stands at each fix, and the
+    mean position of the fixes around it), a run of standing fixes is one cluster, kept
+    once at its first fix, as long as the fixes' mean positions stay within
+    ``min_dist`` of the run's running centroid (a lone GPS jump does not cut it); the
+    fix after a run is kept. Returns the kept fixes and, then, whether each starts a
+    standing run."""
     if len(cand_pts) <= 2 or min_dist <= 0:
-        return cand_pts
+        return cand_pts if still is None else (cand_pts, np.zeros(len(cand_pts), dtype=bool))
     xs = x[cand_pts].tolist()
     ys = y[cand_pts].tolist()
     gaps = gap_after.tolist()
     d2 = min_dist * min_dist
     keep = [0]
     lx, ly = xs[0], ys[0]
+    if still is None:
+        for i in range(1, len(xs)):
+            dx = xs[i] - lx
+            dy = ys[i] - ly
+            if dx * dx + dy * dy > d2 or gaps[i] or gaps[i - 1]:
+                keep.append(i)
+                lx, ly = xs[i], ys[i]
+        if keep[-1] != len(xs) - 1:
+            keep.append(len(xs) - 1)
+        return cand_pts[np.asarray(keep, dtype=np.int64)]
+    st = still[0].tolist()
+    mxs = still[1].tolist()
+    mys = still[2].tolist()
+    stop = [bool(st[0])]
+    sx, sy, sn = mxs[0], mys[0], 1  # running sums of the standing run's window means
     for i in range(1, len(xs)):
+        gap = gaps[i] or gaps[i - 1]
+        if st[i] and stop[-1] and not gap:  # inside a standing run
+            dx = mxs[i] - sx / sn
+            dy = mys[i] - sy / sn
+            if dx * dx + dy * dy <= d2:
+                sx += mxs[i]
+                sy += mys[i]
+                sn += 1
+                continue
         dx = xs[i] - lx
         dy = ys[i] - ly
-        if dx * dx + dy * dy > d2 or gaps[i] or gaps[i - 1]:
+        if st[i] or (stop[-1] and not st[i]) or dx * dx + dy * dy > d2 or gap:
             keep.append(i)
+            stop.append(bool(st[i]))
             lx, ly = xs[i], ys[i]
+            sx, sy, sn = mxs[i], mys[i], 1
     if keep[-1] != len(xs) - 1:
         keep.append(len(xs) - 1)
-    return cand_pts[np.asarray(keep, dtype=np.int64)]
+        stop.append(False)
+    k = np.asarray(keep, dtype=np.int64)
+    return cand_pts[k], np.asarray(stop, dtype=bool)
+
+
+def _spikes(hx, hy, ht, forced, min_leg: float, max_dt: float) -> np.ndarray:
+    """HMM steps that are GPS spikes: both legs to the neighbouring steps longer than
+    ``min_leg``, the legs within 45° of each other (out and back), and the neighbours
+    less than ``max_dt`` seconds apart: no car drives out and back that far that fast,
+    while a multipath jump next to another road is reachable and so is not caught by
+    the unreachable-step rule."""
+    n = len(hx)
+    if n < 3:
+        return np.zeros(0, dtype=np.int64)
+    ax, ay = hx[:-2] - hx[1:-1], hy[:-2] - hy[1:-1]
+    bx, by = hx[2:] - hx[1:-1], hy[2:] - hy[1:-1]
+    d1 = np.hypot(ax, ay)
+    d2 = np.hypot(bx, by)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        cos = (ax * bx + ay * by) / (d1 * d2)
+    ok = (
+        (np.minimum(d1, d2) > min_leg)
+        & (cos > math.cos(math.radians(45.0)))
+        & (ht[2:] - ht[:-2] <= max_dt)
+        & ~forced[:-1]
+        & ~forced[1:]
+    )
+    return np.flatnonzero(ok) + 1
+
+
+def _whittaker(t: np.ndarray, y: np.ndarray, w: np.ndarray, q: float) -> np.ndarray:
+    """Smooth ``y(t)`` (along-route distances) with a random-acceleration prior:
+    minimise ``sum w (s - y)^2 + sum a^2 m / q``, where ``a`` is the second divided
+    difference of ``s`` (acceleration, m/s^2) at each inner sample and ``m`` its time
+    span: a pentadiagonal system, solved by banded Cholesky in O(n). Times must
+    increase strictly (the caller skips segments with repeated times)."""
+    from scipy.linalg import solveh_banded
+
+    n = len(y)
+    h = np.diff(t)
+    hl, hr = h[:-1], h[1:]
+    mid = 0.5 * (hl + hr)
+    cm = 1.0 / (hl * mid)
+    cp = 1.0 / (hr * mid)
+    c0 = -(cm + cp)
+    g = mid / q
+    d0 = np.array(w, dtype=np.float64)
+    d1 = np.zeros(n - 1)
+    d2 = np.zeros(n - 2)
+    d0[:-2] += g * cm * cm
+    d0[1:-1] += g * c0 * c0
+    d0[2:] += g * cp * cp
+    d1[:-1] += g * cm * c0
+    d1[1:] += g * c0 * cp
+    d2 += g * cm * cp
+    ab = np.zeros((3, n))
+    ab[0, 2:] = d2
+    ab[1, 1:] = d1
+    ab[2] = d0
+    try:
+        return solveh_banded(ab, w * y, check_finite=False)
+    except (np.linalg.LinAlgError, ValueError):
+        return y
+
+
+def _standing(t, x, y, window_s: float, radius: float, min_fixes: int = 2):
+    """Whether the car stands at each fix (time order): the mean positions of the fixes
+    in the ``window_s`` before and after it (each at least ``min_fixes`` fixes) are within
+    ``radius`` of each other, i.e. a mean speed under about ``radius / window_s``; and
+    the mean position of the fixes within ``window_s`` either side."""
+    n = len(t)
+    if n < 4:
+        return np.zeros(n, dtype=bool), x, y
+    cx = np.r_[0.0, np.cumsum(x)]
+    cy = np.r_[0.0, np.cumsum(y)]
+    i = np.arange(n)
+    lo = np.searchsorted(t, t - window_s, side="left")
+    hi = np.searchsorted(t, t + window_s, side="right")
+    nb = i + 1 - lo
+    na = hi - i
+    bx = (cx[i + 1] - cx[lo]) / nb
+    by = (cy[i + 1] - cy[lo]) / nb
+    ax = (cx[hi] - cx[i]) / na
+    ay = (cy[hi] - cy[i]) / na
+    still = (
+        (nb >= max(min_fixes, 2))
+        & (na >= max(min_fixes, 2))
+        & (np.hypot(ax - bx, ay - by) <= radius)
+    )
+    return still, (cx[hi] - cx[lo]) / (hi - lo), (cy[hi] - cy[lo]) / (hi - lo)
 
 
 def _fill_segments(segv: np.ndarray, ts_us: np.ndarray) -> np.ndarray:
