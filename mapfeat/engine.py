@@ -14,11 +14,16 @@ import os
 import sys
 from collections.abc import Callable, Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
+from concurrent.futures.process import BrokenProcessPool
 from typing import Any
 
 from mapfeat.errors import EngineError
 
-__all__ = ["run_drives", "default_workers"]
+__all__ = ["run_drives", "default_workers", "MAX_RETRIES"]
+
+#: Times a drive whose worker process died is run again before it becomes an error row
+#: (both engines).
+MAX_RETRIES = 2
 
 # Per-process state of a pool worker, set once by its initializer. This is the worker's
 # own cache, not configuration: configuration travels inside make_state.
@@ -73,26 +78,33 @@ def run_drives(
     make_state
         Picklable zero-argument callable building the per-worker state.
     workers
-        Process count for ``engine="local"``; default the core count. 1 runs in-process.
+        Process count for ``engine="local"`` (default the core count; 1 runs
+        in-process), or the number of Ray actors (default the cluster's CPUs).
     engine
         ``"local"`` (process pool) or ``"ray"``.
     desc
         Label of the progress bar (stderr).
     ray_address
-        Ray cluster address; ``None`` starts a local Ray.
+        Ray cluster address; default ``$RAY_ADDRESS``, else a local Ray is started.
     """
     from tqdm import tqdm
 
     drive_ids = list(drive_ids)
+    if engine not in ("local", "ray"):
+        raise EngineError(f"unknown engine {engine!r}; use 'local' or 'ray'")
+    if workers is not None and int(workers) < 1:
+        raise EngineError(f"--workers must be >= 1, got {workers}")
+    if engine == "ray":
+        _require_ray()  # say how to install it even when there is nothing to do
     if not drive_ids:
         return []
     if engine == "ray":
-        return _run_ray(task, drive_ids, make_state, desc, ray_address)
-    if engine != "local":
-        raise EngineError(f"unknown engine {engine!r}; use 'local' or 'ray'")
+        from mapfeat._ray import run_on_ray
+
+        return run_on_ray(
+            task, drive_ids, make_state, desc=desc, address=ray_address, workers=workers
+        )
     workers = default_workers() if workers is None else int(workers)
-    if workers < 1:
-        raise EngineError(f"--workers must be >= 1, got {workers}")
     bar = tqdm(total=len(drive_ids), desc=desc, unit="drive", file=sys.stderr, leave=False)
     rows: dict[str, dict] = {}
     try:
@@ -102,35 +114,59 @@ def run_drives(
                 rows[d] = _safe(task, state, d)
                 bar.update()
         else:
-            with ProcessPoolExecutor(
-                max_workers=min(workers, len(drive_ids)),
-                initializer=_init_worker,
-                initargs=(make_state,),
-            ) as pool:
-                futures = {pool.submit(_call, task, d): d for d in drive_ids}
-                for fut in as_completed(futures):
-                    d = futures[fut]
-                    try:
-                        rows[d] = fut.result()
-                    except Exception as exc:  # a worker died (e.g. killed): record, go on
-                        rows[d] = {
-                            "drive_id": d,
-                            "status": "error",
-                            "reason": f"worker failed: {exc}",
-                        }
+            # A worker that dies (killed, out of memory) breaks the whole pool, and every
+            # drive still in it is lost, run or not, without saying which one killed it.
+            # The lost drives run again in a fresh pool; those lost twice run each alone
+            # in its own process, where a death is the drive's own: up to 1 + MAX_RETRIES
+            # times, then the drive is an error row (like a Ray actor's task retries).
+            lost = _pool_round(task, drive_ids, make_state, workers, rows, bar)
+            if lost:
+                lost = _pool_round(task, lost, make_state, workers, rows, bar)
+            for d in lost:
+                for _ in range(1 + MAX_RETRIES):
+                    if not _pool_round(task, [d], make_state, 1, rows, bar):
+                        break
+                else:
+                    rows[d] = {
+                        "drive_id": d,
+                        "status": "error",
+                        "reason": f"worker process died {MAX_RETRIES + 1} times running this "
+                        "drive alone (killed, out of memory, or its state could not be built)",
+                    }
                     bar.update()
     finally:
         bar.close()
     return [rows[d] for d in drive_ids]
 
 
-def _run_ray(task, drive_ids, make_state, desc, ray_address):
+def _pool_round(task, drive_ids, make_state, workers, rows, bar) -> list[str]:
+    """Run ``drive_ids`` in one process pool, filling ``rows``; return the drives lost to
+    a worker process that died."""
+    lost: list[str] = []
+    with ProcessPoolExecutor(
+        max_workers=min(workers, len(drive_ids)),
+        initializer=_init_worker,
+        initargs=(make_state,),
+    ) as pool:
+        futures = {pool.submit(_call, task, d): d for d in drive_ids}
+        for fut in as_completed(futures):
+            d = futures[fut]
+            try:
+                rows[d] = fut.result()
+            except BrokenProcessPool:
+                lost.append(d)
+                continue
+            except Exception as exc:  # e.g. a result that cannot be pickled back
+                rows[d] = {"drive_id": d, "status": "error", "reason": f"worker failed: {exc}"}
+            bar.update()
+    return [d for d in drive_ids if d in set(lost)]
+
+
+def _require_ray() -> None:
     try:
         import ray  # noqa: F401
     except ImportError:
         raise EngineError(
-            "--engine ray needs Ray: install it with `pip install 'mapfeat[ray]'`"
+            "--engine ray needs Ray, which is not installed: "
+            "install it with `pip install 'mapfeat[ray]'`"
         ) from None
-    from mapfeat._ray import run_on_ray
-
-    return run_on_ray(task, drive_ids, make_state, desc=desc, address=ray_address)

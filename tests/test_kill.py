@@ -12,6 +12,7 @@ import os
 import random
 import shutil
 import signal
+import socket
 import subprocess
 import sys
 import time
@@ -165,22 +166,21 @@ def test_killed_jobs_rerun_to_the_clean_store(stores):
     assert sum(f[4] is None for f in figures) >= 2 * KILLS_PER_VERB - 1, figures
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="mapfeat/store/store.py:_remove_stale_temp only deletes a killed writer's "
-    ".part-0.parquet.<uuid>.tmp when it is older than STALE_TEMP_S (1 h), so a re-run right "
-    "after a kill leaves it behind. Fix: name temps .<file>.<hostname>.<pid>.<uuid>.tmp and, "
-    "in Store._atomic_parquet, also delete same-host temps whose pid is no longer alive",
-)
 def test_rerun_sweeps_a_fresh_temp_file_of_a_killed_writer(stores, tmp_path):
     store = tmp_path / "s"
     shutil.copytree(stores["clean"], store)
     d = Store(store).drive_ids("matched")[0]
-    left = (
-        store / "matched" / f"drive_id={d}" / ".part-0.parquet.0123456789abcdef0123456789abcdef.tmp"
-    )
+    # A writer on this host that is gone now: a finished child process's pid.
+    child = subprocess.Popen([sys.executable, "-c", "pass"])
+    child.wait()
+    host = socket.gethostname().replace(".", "_")
+    pdir = store / "matched" / f"drive_id={d}"
+    left = pdir / f".part-0.parquet.{host}.{child.pid}.0123456789abcdef0123456789abcdef.tmp"
     left.write_bytes(b"PAR1 killed mid-write")
+    alive = pdir / f".part-0.parquet.{host}.{os.getpid()}.fedcba9876543210fedcba9876543210.tmp"
+    alive.write_bytes(b"PAR1 being written by a live process")
     rc = main(["match", "--graph", str(stores["graph"]), "--store", str(store), "--workers", "1",
                "--force", "--drives", d])  # fmt: skip
     assert rc == 0
     assert not left.exists()
+    assert alive.exists()  # a live writer's temp file is never touched

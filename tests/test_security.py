@@ -259,15 +259,6 @@ def test_torch_load_always_weights_only():
     assert [c for c in calls if c[1] != "True"] == []
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="mapfeat/store/views.py:_table_sql hands DuckDB read_parquet(<store>/gps/*/part-0"
-    ".parquet) as a glob, so glob characters in the store path (*, ?, [..]) match sibling "
-    "folders: open_store('/x/s*') reads the partitions of /x/sA and /x/sB too (the query "
-    "sandbox then fails on them). Fix: escape the root (glob.escape-style, or list the "
-    "partition files in Python and pass read_parquet([...]) an explicit list), or refuse "
-    "store paths with glob characters in Store/open_store",
-)
 def test_store_path_with_glob_characters_reads_only_itself(world, tmp_path):
     from mapfeat.store import open_store
 
@@ -301,14 +292,6 @@ def test_gpx_entity_declaration_refused(tmp_path):
         read_gps(f)
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="mapfeat/io/readers.py:_read_gpx looks for <!DOCTYPE/<!ENTITY in the first 64 KiB "
-    "only (data[:65536]); after a long comment the DTD is parsed and its entities expanded "
-    "(lat='&lat;' reads as 47.37). Fix: scan the whole file for <!DOCTYPE / <!ENTITY "
-    "before parsing (bytes.find is cheap), or parse with xml.parsers.expat.ParserCreate() "
-    "whose StartDoctypeDeclHandler and EntityDeclHandler raise TraceFileError",
-)
 def test_gpx_entity_declaration_after_long_comment_refused(tmp_path):
     from mapfeat.errors import TraceFileError
     from mapfeat.io import read_gps

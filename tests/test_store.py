@@ -896,6 +896,6 @@ def test_s3_uri_builds_s3_globs():
 
     r = RemoteRoot("s3://bucket/prefix/?region=us-east-1")
     assert r.fs.type_name == "s3" and not r.atomic_rename
-    assert _glob(r, "features") == "s3://bucket/prefix/features/v1/*/part-0.parquet"
-    assert _glob(r, "errors") == "s3://bucket/prefix/errors/*/*/part-0.parquet"
+    assert _glob(r, "features") == "'s3://bucket/prefix/features/v1/*/part-0.parquet'"
+    assert _glob(r, "errors") == "'s3://bucket/prefix/errors/*/*/part-0.parquet'"
     assert r.uri_of("gps/x") == "s3://bucket/prefix/gps/x?region=us-east-1"

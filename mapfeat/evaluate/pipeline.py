@@ -602,10 +602,9 @@ def evaluate(
     EvalResult
         The computed metrics.
     """
-    from mapfeat.store import open_store
+    from mapfeat.store import Store, open_store
 
-    store = Path(store)
-    if not store.is_dir():
+    if not Store(store).exists():
         raise InputError(f"{store}: store not found")
     _check_out(Path(out))  # before the (slow) predictions
     dirs = [Path(run), *(Path(c) for c in compare)]

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
+import os
 import sys
 
 __all__ = ["HELP", "add_arguments", "run"]
@@ -29,7 +31,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--engine", choices=("local", "ray"), default="local", help="batch engine")
     parser.add_argument(
-        "--workers", type=int, metavar="N", help="worker processes (default: cores)"
+        "--workers",
+        type=int,
+        metavar="N",
+        help="worker processes (default: cores); with --engine ray, the number of Ray actors "
+        "(default: the cluster's CPUs)",
+    )
+    parser.add_argument(
+        "--ray-address",
+        metavar="ADDR",
+        help="with --engine ray: the Ray cluster (ray://HOST:10001, HOST:6379 or auto); "
+        "default $RAY_ADDRESS, else a local Ray is started",
     )
     parser.add_argument(
         "--free-flow",
@@ -39,6 +51,24 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "store's other drives per edge (leave-one-out)",
     )
     parser.add_argument("--force", action="store_true", help="recompute drives that are current")
+
+
+@contextlib.contextmanager
+def _ray_address(address: str | None):
+    """Point the Ray engine at ``address`` for the job (as ``$RAY_ADDRESS``, which the
+    engine and Ray read), restoring the environment afterwards."""
+    if not address:
+        yield
+        return
+    old = os.environ.get("RAY_ADDRESS")
+    os.environ["RAY_ADDRESS"] = address
+    try:
+        yield
+    finally:
+        if old is None:
+            os.environ.pop("RAY_ADDRESS", None)
+        else:
+            os.environ["RAY_ADDRESS"] = old
 
 
 def run(args: argparse.Namespace) -> int:
@@ -65,16 +95,19 @@ def run(args: argparse.Namespace) -> int:
             raise InputError("--drives: no drive id given")
     if args.workers is not None and args.workers < 1:
         raise InputError(f"--workers must be >= 1, got {args.workers}")
+    if args.ray_address and args.engine != "ray":
+        raise InputError("--ray-address goes with --engine ray")
     config = ExtractConfig(free_flow=args.free_flow)
-    rows = extract_store(
-        args.store,
-        args.graph,
-        config,
-        drives=drives,
-        engine=args.engine,
-        workers=args.workers,
-        force=args.force,
-    )
+    with _ray_address(args.ray_address):
+        rows = extract_store(
+            args.store,
+            args.graph,
+            config,
+            drives=drives,
+            engine=args.engine,
+            workers=args.workers,
+            force=args.force,
+        )
     _check(rows)
     counts = {s: sum(r.get("status") == s for r in rows) for s in ("ok", "skipped", "error")}
     n_rows = sum(int(r.get("rows", 0)) for r in rows)

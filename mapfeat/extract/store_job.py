@@ -274,9 +274,9 @@ def extract_store(
     from mapfeat.engine import run_drives
     from mapfeat.store import Store
 
-    if not Path(store_root).is_dir():
-        raise InputError(f"{store_root}: store not found")
     store = Store(store_root)
+    if not store.exists():
+        raise InputError(f"{store_root}: store not found")
     graph_dir = Path(graph_dir)
     for f in ("edges.parquet", "nodes.parquet", "meta.json"):
         if not (graph_dir / f).is_file():

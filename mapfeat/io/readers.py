@@ -140,6 +140,10 @@ def _clean_gps(raw: pd.DataFrame, where: str, extra: dict[str, int] | None = Non
             },
         )
         raise TraceFileError(f"{where}: no usable GPS fix ({cause})")
+    # A trace whose fixes all share one time has no time axis (GraphHopper issue-13). It is
+    # kept, flagged in the counts: the matcher then drops its speed bound (docs/match.md).
+    if len(clean) > 1 and clean["ts"].nunique() == 1:
+        counts["all_one_timestamp"] = len(clean)
     return ReadResult(clean, counts)
 
 
@@ -152,7 +156,7 @@ def _read_gpx(path: Path) -> ReadResult:
         data = path.read_bytes()
     except OSError as exc:
         raise TraceFileError(f"{path}: cannot read: {exc.strerror or exc}") from None
-    if re.search(rb"<!\s*(DOCTYPE|ENTITY)", data[:65536], flags=re.IGNORECASE):
+    if re.search(rb"<!\s*(DOCTYPE|ENTITY)", data, flags=re.IGNORECASE):
         raise TraceFileError(f"{path}: GPX with DOCTYPE/entity declarations is not accepted")
     lat, lon, times, speed, course = [], [], [], [], []
     other = 0

@@ -12,7 +12,7 @@ from __future__ import annotations
 import functools
 from pathlib import Path
 
-from mapfeat.errors import InputError
+from mapfeat.errors import InputError, MatchError
 from mapfeat.match.config import MatchConfig
 
 __all__ = ["match_store", "STAGE", "MATCH_CODE"]
@@ -112,6 +112,8 @@ def _match_task(state: dict, drive_id: str) -> dict:
             return {"drive_id": drive_id, "status": "skipped"}
         gps = store.read("gps", drive_id)
         res = state["matcher"].match(gps)
+        if len(gps) and res.matched["edge_id"].isna().all():
+            raise MatchError(f"no fix within {config.search_radius_m:g} m of a road")
         manifest = {
             "fingerprint": fp,
             "inputs": {"gps": _gps_fp(store, drive_id)},

@@ -8,7 +8,7 @@ import time
 import numpy as np
 import pandas as pd
 
-from mapfeat.errors import EmptyGraphError, InputError
+from mapfeat.errors import EmptyGraphError, InputError, MatchError
 from mapfeat.match.config import MATCHED_COLUMNS, MatchConfig, MatchResult
 from mapfeat.match.hmm import posteriors, viterbi
 from mapfeat.match.routing import LineGraph
@@ -109,6 +109,7 @@ class Matcher:
         vidx = np.flatnonzero(valid)
         vidx = vidx[np.argsort(ts_us[vidx], kind="stable")]
         m = len(vidx)
+        _check_not_swapped(self.graph, lat[vidx], lon[vidx])
         # per valid (time-sorted) fix
         t_s = (ts_us[vidx] - (ts_us[vidx[0]] if m else 0)) / 1e6
         x, y = self.graph.to_xy(lon[vidx], lat[vidx])
@@ -1082,3 +1083,25 @@ def _route_frame(routes, edge_ids) -> pd.DataFrame:
     seq = np.concatenate([np.arange(len(r), dtype=np.int32) for r in routes])
     eid = np.concatenate([np.asarray(e, dtype=np.int64) for e in edge_ids])
     return pd.DataFrame({"segment": seg, "seq": seq, "edge_id": eid})
+
+
+def _check_not_swapped(graph, lat: np.ndarray, lon: np.ndarray, margin_deg: float = 0.05) -> None:
+    """Refuse a trace that lies outside the graph only because lat and lon are swapped."""
+    if len(lat) == 0 or graph.n_nodes == 0:
+        return
+    (lon0, lat0), (lon1, lat1) = graph.node_lonlat.min(axis=0), graph.node_lonlat.max(axis=0)
+
+    def inside(la: np.ndarray, lo: np.ndarray) -> int:
+        return int(
+            np.count_nonzero(
+                (la >= lat0 - margin_deg)
+                & (la <= lat1 + margin_deg)
+                & (lo >= lon0 - margin_deg)
+                & (lo <= lon1 + margin_deg)
+            )
+        )
+
+    if inside(lat, lon) == 0 and inside(lon, lat) > len(lat) // 2:
+        raise MatchError(
+            "lat and lon look swapped (the trace is inside the graph's bounds only when swapped)"
+        )

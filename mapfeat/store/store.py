@@ -26,6 +26,7 @@ import functools
 import hashlib
 import json
 import os
+import socket
 import time
 import uuid
 from collections.abc import Mapping
@@ -39,7 +40,7 @@ import pyarrow.fs as pafs
 import pyarrow.parquet as pq
 
 import mapfeat
-from mapfeat.errors import StoreError
+from mapfeat.errors import SchemaError, StoreError
 from mapfeat.store._remote import RemoteRoot, is_uri
 from mapfeat.store.layout import (
     DATA_FILE,
@@ -319,6 +320,7 @@ class Store:
         except (OSError, pa.ArrowException) as exc:
             raise StoreError(f"{path}: unreadable partition: {exc}") from None
         schema = load_schema(table)
+        _check_version(path, table, tbl.schema)
         for field in schema:  # a file older than a newly added nullable column
             if field.name not in tbl.column_names and (columns is None or field.name in columns):
                 tbl = tbl.append_column(field, pa.nulls(tbl.num_rows, type=field.type))
@@ -452,7 +454,7 @@ class Store:
         while not d.exists():
             created.append(d)
             d = d.parent
-        tmp = final.parent / f".{final.name}.{uuid.uuid4().hex}.tmp"
+        tmp = final.parent / _temp_name(final)
         if not created:
             _remove_stale_temp(final.parent)
         try:
@@ -600,8 +602,35 @@ def _to_pandas(tbl: pa.Table, schema: pa.Schema) -> pd.DataFrame:
 STALE_TEMP_S = 3600.0
 
 
+_HOST = socket.gethostname().replace(".", "_")
+
+
+def _temp_name(final: Path) -> Path:
+    """Hidden temp name beside ``final`` that says which process on which host writes it."""
+    return final.parent / f".{final.name}.{_HOST}.{os.getpid()}.{uuid.uuid4().hex}.tmp"
+
+
+def _writer_gone(name: str) -> bool:
+    """True when a temp file's writer ran on this host and that process no longer exists."""
+    parts = name.split(".")
+    # .<file name with dots>.<host>.<pid>.<uuid>.tmp
+    if len(parts) < 6 or parts[-4] != _HOST or not parts[-3].isdigit():
+        return False
+    pid = int(parts[-3])
+    if pid == os.getpid():
+        return False
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return True
+    except PermissionError:  # alive, owned by someone else
+        return False
+    return False
+
+
 def _remove_stale_temp(folder: Path) -> None:
-    """Delete temp files a killed writer left in ``folder`` (older than STALE_TEMP_S)."""
+    """Delete temp files a killed writer left in ``folder``: those of a dead process on
+    this host, and any older than STALE_TEMP_S (another host's, or an old naming)."""
     now = time.time()
     try:
         entries = list(os.scandir(folder))
@@ -610,14 +639,14 @@ def _remove_stale_temp(folder: Path) -> None:
     for e in entries:
         if e.name.startswith(".") and e.name.endswith(".tmp"):
             try:
-                if now - e.stat().st_mtime > STALE_TEMP_S:
+                if _writer_gone(e.name) or now - e.stat().st_mtime > STALE_TEMP_S:
                     os.unlink(e.path)
             except OSError:
                 pass
 
 
 def _atomic_text(text: str, final: Path) -> None:
-    tmp = final.parent / f".{final.name}.{uuid.uuid4().hex}.tmp"
+    tmp = final.parent / _temp_name(final)
     try:
         with open(tmp, "w", encoding="utf-8") as fh:
             fh.write(text)
@@ -625,3 +654,16 @@ def _atomic_text(text: str, final: Path) -> None:
     except BaseException:
         tmp.unlink(missing_ok=True)
         raise
+
+
+def _check_version(path, table: str, file_schema: pa.Schema) -> None:
+    """Refuse a partition written by a newer schema version than this mapfeat knows."""
+    raw = (file_schema.metadata or {}).get(b"mapfeat.schema_version")
+    if raw is None:
+        return
+    found, known = int(raw), schema_version(table)
+    if found > known:
+        raise SchemaError(
+            f"{path}: written by schema {table} v{found}, this mapfeat reads up to v{known}: "
+            "upgrade mapfeat"
+        )

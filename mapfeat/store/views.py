@@ -74,10 +74,18 @@ def _first_file(root: Path | RemoteRoot, table: str) -> Path | str | None:
     return min(tdir.glob(pattern), default=None)
 
 
+def _escape_glob(path: str) -> str:
+    """Make DuckDB read glob characters in a store's own path literally (``[*]`` etc.),
+    so that a store named ``st*re`` never reads its sibling folders."""
+    return "".join(f"[{c}]" if c in "*?[" else c for c in path)
+
+
 def _glob(root: Path | RemoteRoot, table: str) -> str:
+    """The ``read_parquet`` argument (SQL literal) that reads every partition of ``table``."""
     if isinstance(root, RemoteRoot):
-        return root.engine_path(table_glob(PurePosixPath(), table))
-    return table_glob(root, table)
+        return _lit(root.engine_path(table_glob(PurePosixPath(), table)))
+    tdir = str(table_dir(root, table))
+    return _lit(_escape_glob(tdir) + table_glob(root, table).removeprefix(tdir))
 
 
 def _table_sql(con, root: Path | RemoteRoot, table: str) -> str:
@@ -85,7 +93,7 @@ def _table_sql(con, root: Path | RemoteRoot, table: str) -> str:
     if _first_file(root, table) is None:
         cols = ", ".join(f"CAST(NULL AS {duckdb_type(f.type)}) AS {_q(f.name)}" for f in schema)
         return f"SELECT {cols} WHERE false"
-    glob = _lit(_glob(root, table))
+    glob = _glob(root, table)
     hive = (
         "{'stage': VARCHAR, 'drive_id': VARCHAR}" if table == "errors" else "{'drive_id': VARCHAR}"
     )

@@ -27,7 +27,6 @@ import io
 import os
 from collections.abc import Sequence
 from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
 import pyarrow as pa
@@ -210,12 +209,12 @@ def connect(store):
 
     if isinstance(store, duckdb.DuckDBPyConnection):
         return store
-    from mapfeat.store import open_store
+    from mapfeat.store import Store, open_store
 
-    root = store if isinstance(store, str | os.PathLike) else store.root
-    if not Path(root).is_dir():
-        raise StoreError(f"{root}: store not found")
-    return open_store(root)
+    st = store if isinstance(store, Store) else Store(store)
+    if not st.exists():
+        raise StoreError(f"{st.root}: store not found")
+    return open_store(st.root)
 
 
 def _columns(con, view: str) -> list[str]:

@@ -125,10 +125,13 @@ def set_threads(requested: int = 0) -> int:
 
 def _store_path(store) -> str | None:
     """The store directory as an absolute path (None for a bare DuckDB connection)."""
+    from mapfeat.store import Store
+
     if isinstance(store, str | os.PathLike):
-        return str(Path(store).resolve())
-    root = getattr(store, "root", None)
-    return str(Path(root).resolve()) if root is not None else None
+        store = Store(store)
+    if not isinstance(store, Store):
+        return None
+    return store.uri if store.remote is not None else str(Path(store.root).resolve())
 
 
 def _comparable(cfg: TrainConfig) -> TrainConfig:
