@@ -33,6 +33,7 @@ import pyarrow as pa
 import pyarrow.compute as pc
 
 from mapfeat.errors import ConfigError, StoreError
+from mapfeat.extract.config import FEATURE_COLUMNS
 from mapfeat.train.config import DataConfig, SplitConfig, TrainConfig
 
 __all__ = [
@@ -51,27 +52,10 @@ __all__ = [
     "check_store",
 ]
 
-#: Categories 1–4 of SPEC §6, the LSTM inputs (8 per step).
-MAP14_COLUMNS: tuple[str, ...] = (
-    "dist_intersection_m",
-    "dist_traffic_light_m",
-    "dist_pedestrian_crossing_m",
-    "dist_yield_sign_m",
-    "speed_limit_kmh",
-    "free_flow_speed_kmh",
-    "curvature_1pm",
-    "turn_number",
-)
+#: Categories 1–4 of SPEC §6, the LSTM inputs (8 per step): the first 8 feature columns.
+MAP14_COLUMNS: tuple[str, ...] = FEATURE_COLUMNS[:8]
 #: Categories 5–6 of SPEC §6, the FC inputs (7 values at the current step).
-MAP56_COLUMNS: tuple[str, ...] = (
-    "our_road_heading_deg",
-    "other_roads_heading_deg",
-    "future_heading_1m_deg",
-    "future_heading_5m_deg",
-    "future_heading_10m_deg",
-    "future_heading_20m_deg",
-    "future_heading_50m_deg",
-)
+MAP56_COLUMNS: tuple[str, ...] = FEATURE_COLUMNS[8:]
 TARGET_COLUMNS: tuple[str, ...] = ("steering_deg", "speed_kmh")
 
 _SPEED_SCALE_KMH = 100.0
