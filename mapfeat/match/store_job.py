@@ -207,7 +207,7 @@ def match_store(
     )
     if not drives:
         return []
-    return run_drives(
+    rows = run_drives(
         _match_task,
         drives,
         make_state,
@@ -216,3 +216,11 @@ def match_store(
         desc="match",
         ray_address=ray_address,
     )
+    # A task records its own failure; a worker that died (killed, out of memory) could not.
+    for row in rows:
+        if row.get("status") == "error":
+            try:
+                store.record_error(STAGE, row["drive_id"], row.get("reason", "unknown error"))
+            except Exception as exc:  # recording must not hide the other drives' results
+                row["reason"] = f"{row.get('reason')}; also could not record it: {exc}"
+    return rows

@@ -69,7 +69,7 @@ def plan_route(
     length = 0.0
     prev = None
     plan: list[str] = []
-    failures = 0
+    failures = stuck = 0
     while length < min_length_m:
         if failures > 100:
             raise MapfeatError(f"simulate: no route found from node {cur} (town not connected)")
@@ -89,10 +89,14 @@ def plan_route(
             return None if (u == _cur and v == _prev) else d["time"]
 
         try:
-            path = nx.shortest_path(G, cur, dest, weight=weight)
+            # Stuck 10 times at one node: its only way out is back (a dead end), where a
+            # driver does turn round.
+            path = nx.shortest_path(G, cur, dest, weight="time" if stuck >= 10 else weight)
         except nx.NetworkXNoPath:
             failures += 1
+            stuck += 1
             continue
+        stuck = 0
         for a, b in zip(path[:-1], path[1:], strict=True):
             length += G[a][b]["length"]
         route.extend(path[1:])
