@@ -82,6 +82,19 @@ def test_schema_files_load_and_features_are_spec():
 
 
 # ------------------------------------------------------------------------ write/read
+def test_relative_store_root_writes_reads_and_records_errors(tmp_path, monkeypatch):
+    """A store given as a relative path (the demo's default) works like an absolute one."""
+    monkeypatch.chdir(tmp_path)
+    store = Store("rel/st")
+    df = _features(3)
+    path = store.write("features", "d1", df, {"fingerprint": "fp"})
+    assert path.resolve() == (tmp_path / "rel/st/features/v1/drive_id=d1/part-0.parquet")
+    assert len(store.read("features", "d1")) == 3
+    store.record_error("ingest", "d2", "bad file")
+    assert store.errors("ingest")["drive_id"].tolist() == ["d2"]
+    assert not list((tmp_path / "rel").rglob("*.tmp"))
+
+
 def test_write_read_roundtrip(tmp_path):
     store = Store(tmp_path / "st")
     df = _features(5, other_roads_heading_deg=[[90.0, -90.0], None, [], [1.5], [2.0]])

@@ -605,9 +605,9 @@ STALE_TEMP_S = 3600.0
 _HOST = socket.gethostname().replace(".", "_")
 
 
-def _temp_name(final: Path) -> Path:
-    """Hidden temp name beside ``final`` that says which process on which host writes it."""
-    return final.parent / f".{final.name}.{_HOST}.{os.getpid()}.{uuid.uuid4().hex}.tmp"
+def _temp_name(final: Path) -> str:
+    """Hidden temp file name for ``final`` that says which process on which host writes it."""
+    return f".{final.name}.{_HOST}.{os.getpid()}.{uuid.uuid4().hex}.tmp"
 
 
 def _writer_gone(name: str) -> bool:
