@@ -221,6 +221,6 @@ def match_store(
         if row.get("status") == "error":
             try:
                 store.record_error(STAGE, row["drive_id"], row.get("reason", "unknown error"))
-            except Exception as exc:  # recording must not hide the other drives' results
-                row["reason"] = f"{row.get('reason')}; also could not record it: {exc}"
+            except Exception:  # e.g. a read-only store: the row's reason still reaches stderr
+                pass
     return rows
