@@ -885,16 +885,6 @@ def test_simulate_match_extract_against_truth(sim_vs_truth):
     )
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="matcher v2 detour: in drive_000 (seed 13) the car stands 30 s about 7 m before "
-    "a junction, a 35 m multipath outlier comes at 08:03:09, and the matcher drives right "
-    "onto edge 38 and U-turns back (37) before taking the true left turn (39); the 413 rows "
-    "of the stop are off the true edge and their 50 m look-ahead sees the wrong turn "
-    "(future_heading_50m MAE 5.0 deg on the edge-right rows). Fix in mapfeat/match/trace.py. "
-    "Also curvature MAE 0.0033 on this sample since matcher v2's along-route placement, not "
-    "yet analysed (2 h benchmark: 0.0021 on all rows, 0.0017 on edge-right rows)",
-)
 def test_simulate_matcher_no_detour_at_a_stop(sim_vs_truth):
     from mapfeat.extract.compare import compare_features
 

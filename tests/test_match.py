@@ -537,6 +537,47 @@ def test_isolated_outlier_does_not_break_the_segment():
     assert broken.matched["segment"].max() == 2
 
 
+def test_lone_jump_at_a_stop_is_no_detour():
+    # 1 Hz (the stop model is off): the car drives east on 0-1, stands 30 s 7 m before
+    # the junction at x=100, then turns left (north). During the stop one fix jumps
+    # 35 m onto the cross road south of the junction, where its only candidates are.
+    # That fix is a lone GPS jump (35 m from the fixes 1 s before and after it, which
+    # lie within metres of each other): left out of the HMM and placed on the route.
+    # Without the rule the path drives south to it and U-turns back (route ids
+    # 0, 2, 6, 4, 0, 3 with this seed: south, back north, and U-turns once more).
+    g = make_graph(
+        [
+            (0, 0, 1, [(0, 0), (100, 0)], False),
+            (1, 1, 2, [(100, 0), (200, 0)], False),
+            (2, 1, 3, [(100, 0), (100, -100)], False),
+            (3, 1, 4, [(100, 0), (100, 100)], False),
+        ]
+    )
+    rng = np.random.default_rng(5)
+    v = 10.0
+    t = np.arange(0.0, 60.0)
+    t1, t2 = 9.3, 39.3  # stands at x=93 from t1 to t2, then north up x=100
+    s = np.where(t < t1, v * t, np.where(t < t2, 93.0, 93.0 + v * (t - t2)))
+    xt = np.minimum(s, 100.0)
+    yt = np.maximum(s - 100.0, 0.0)
+    xs = xt + rng.normal(0, 2.0, len(t))
+    ys = yt + rng.normal(0, 2.0, len(t))
+    j = 25  # standing
+    xs[j], ys[j] = 101.0, -34.0
+    tr = make_trace(xs, ys, t=t).assign(accuracy_m=5.0)  # radius 25 m
+    res = match_trace(g, tr)
+    m = res.matched
+    assert res.route["edge_id"].tolist() == [edge_of(g, 0, 1), edge_of(g, 1, 4)]
+    standing = (t > t1 + 1) & (t < t2 - 1)
+    assert (m["edge_id"][standing] == edge_of(g, 0, 1)).all()
+    assert m["dist_m"].iloc[j] > 30  # placed on the route, far from its own position
+    assert res.stats["outliers"] == 1
+    old = match_trace(g, tr, MatchConfig(outlier_fix_max_dt_s=0.0))
+    assert edge_of(g, 1, 3) in old.route["edge_id"].tolist()  # the detour this prevents
+    with pytest.raises(ConfigError):
+        MatchConfig(outlier_fix_max_dt_s=-1.0)
+
+
 def _stop_trace(hz, rng, stand_x=94.0, stand_s=20.0, v=10.0):
     """Drive east along y=0 at v m/s to x=stand_x, stand stand_s seconds, then go on."""
     t1 = stand_x / v

@@ -63,6 +63,13 @@ class MatchConfig:
         A kept fix that no route reaches from its neighbour while the fixes either side
         of it reach each other is dropped from the HMM as an outlier (it is placed on
         the route afterwards, like a thinned fix) rather than breaking the segment.
+    outlier_fix_max_dt_s
+        With ``outlier_skip``: a fix more than 6σ_z from the position the fixes just
+        before and after it give for its time, while those two are closer to each
+        other than to it and at most this many seconds apart, is a lone GPS jump: left
+        out of the HMM (and of thinning) and placed on the route afterwards. Only where
+        the stop model is off by sampling (either ``stop_window_s`` window holds fewer
+        than ``stop_min_fixes`` fixes: 1 Hz). 0 disables.
     spike_max_dt_s
         A kept fix whose legs to both neighbouring steps exceed 4σ_z and point the same
         way (within 45°), with the neighbours at most this many seconds apart, is a GPS
@@ -125,6 +132,7 @@ class MatchConfig:
     uturn_penalty_m: float = 40.0
     rescue_slack_m: float = 0.0
     outlier_skip: bool = True
+    outlier_fix_max_dt_s: float = 3.0
     spike_max_dt_s: float = 0.0
     max_gap_s: float = 180.0
     breakage_distance_m: float = 2000.0

@@ -154,6 +154,26 @@ class Matcher:
 
         # thinning: keep fixes with candidates, farther than thin_factor*sigma from the last kept
         with_c = np.flatnonzero(has)
+        jumps = 0
+        if cfg.outlier_skip and cfg.outlier_fix_max_dt_s > 0 and len(with_c) > 2:
+            # a lone fix far from both of its neighbours, which lie close together and a
+            # few seconds apart, is a GPS jump: no car drives out and back that fast. It
+            # is left out of the HMM (and of thinning) and placed on the route
+            # afterwards, like a thinned fix (docs/match.md, step 8)
+            tw = t_s[with_c]
+            spk = _fix_spikes(tw, x[with_c], y[with_c], 6.0 * sigma, cfg.outlier_fix_max_dt_s)
+            if len(spk) and cfg.stop_window_s > 0:
+                # where the stop model sees the fix (dense traces: both of its windows
+                # hold stop_min_fixes), a lone jump at a stop is one fix of the stop's
+                # median already: the rule is for the sampling the stop model is off at
+                w = cfg.stop_window_s
+                nb = spk + 1 - np.searchsorted(tw, tw[spk] - w, side="left")
+                na = np.searchsorted(tw, tw[spk] + w, side="right") - spk
+                need = max(int(cfg.stop_min_fixes), 2)
+                spk = spk[(nb < need) | (na < need)]
+            jumps = len(spk)
+            if jumps:
+                with_c = np.delete(with_c, spk)
         # a raw time gap (between any two consecutive valid fixes) follows this fix
         raw_gaps = np.zeros(m, dtype=np.int64)
         if m > 1:
@@ -335,7 +355,7 @@ class Matcher:
             keep = np.ones(nk, dtype=bool)
             keep[out] = False
             kept, hx, hy, ht, single = kept[keep], hx[keep], hy[keep], ht[keep], single[keep]
-        stats["outliers"] = outliers_total
+        stats["outliers"] = outliers_total + jumps
         stats["kept"] = int(len(kept))
         timing["routing_s"] = time.perf_counter() - t1
 
@@ -948,6 +968,28 @@ def _thin(cand_pts: np.ndarray, x, y, min_dist: float, gap_after: np.ndarray, st
         stop.append(False)
     k = np.asarray(keep, dtype=np.int64)
     return cand_pts[k], np.asarray(stop, dtype=bool)
+
+
+def _fix_spikes(t, x, y, min_dev: float, max_dt: float) -> np.ndarray:
+    """Fixes (time order) that are lone GPS jumps: farther than ``min_dev`` from where
+    the neighbouring fixes put the car at its time (linear in time between them), both
+    neighbours closer to each other than to it (out and back: the legs within 60° of
+    each other) and at most ``max_dt`` seconds apart. The first and last fix are never
+    spikes."""
+    n = len(t)
+    if n < 3:
+        return np.zeros(0, dtype=np.int64)
+    d1 = np.hypot(x[1:-1] - x[:-2], y[1:-1] - y[:-2])
+    d2 = np.hypot(x[2:] - x[1:-1], y[2:] - y[1:-1])
+    d0 = np.hypot(x[2:] - x[:-2], y[2:] - y[:-2])
+    span = t[2:] - t[:-2]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        f = np.where(span > 0, (t[1:-1] - t[:-2]) / span, 0.5)
+    dev = np.hypot(
+        x[1:-1] - (x[:-2] + f * (x[2:] - x[:-2])), y[1:-1] - (y[:-2] + f * (y[2:] - y[:-2]))
+    )
+    ok = (dev > min_dev) & (d0 < np.minimum(d1, d2)) & (span <= max_dt)
+    return np.flatnonzero(ok) + 1
 
 
 def _spikes(hx, hy, ht, forced, min_leg: float, max_dt: float) -> np.ndarray:
