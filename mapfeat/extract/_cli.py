@@ -7,6 +7,8 @@ import contextlib
 import os
 import sys
 
+from mapfeat._batchcli import add_batch_arguments, batch_drives
+
 __all__ = ["HELP", "add_arguments", "run"]
 
 HELP = "compute the 15 map features on the 0.1 s grid for every matched drive"
@@ -24,25 +26,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--graph", required=True, metavar="DIR", help="graph folder (mapfeat graph)"
     )
     parser.add_argument("--store", required=True, metavar="STORE", help="feature store")
-    parser.add_argument(
-        "--drives",
-        metavar="ID,...",
-        help="comma-separated drive ids (default: every matched drive)",
-    )
-    parser.add_argument("--engine", choices=("local", "ray"), default="local", help="batch engine")
-    parser.add_argument(
-        "--workers",
-        type=int,
-        metavar="N",
-        help="worker processes (default: cores); with --engine ray, the number of Ray actors "
-        "(default: the cluster's CPUs)",
-    )
-    parser.add_argument(
-        "--ray-address",
-        metavar="ADDR",
-        help="with --engine ray: the Ray cluster (ray://HOST:10001, HOST:6379 or auto); "
-        "default $RAY_ADDRESS, else a local Ray is started",
-    )
+    add_batch_arguments(parser, redo="recompute drives that are current")
     parser.add_argument(
         "--free-flow",
         choices=("geometry", "fleet"),
@@ -50,7 +34,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="free-flow speed from road geometry and class, or the median speed of the "
         "store's other drives per edge (leave-one-out)",
     )
-    parser.add_argument("--force", action="store_true", help="recompute drives that are current")
 
 
 @contextlib.contextmanager
@@ -84,19 +67,10 @@ def run(args: argparse.Namespace) -> int:
     int
         0 when every drive is done, 1 when some failed (see the ``errors`` table).
     """
-    from mapfeat.errors import InputError
     from mapfeat.extract.config import ExtractConfig
     from mapfeat.extract.store_job import _check, extract_store
 
-    drives = None
-    if args.drives:
-        drives = [d.strip() for d in args.drives.split(",") if d.strip()]
-        if not drives:
-            raise InputError("--drives: no drive id given")
-    if args.workers is not None and args.workers < 1:
-        raise InputError(f"--workers must be >= 1, got {args.workers}")
-    if args.ray_address and args.engine != "ray":
-        raise InputError("--ray-address goes with --engine ray")
+    drives = batch_drives(args)
     config = ExtractConfig(free_flow=args.free_flow)
     with _ray_address(args.ray_address):
         rows = extract_store(

@@ -9,6 +9,8 @@ import sys
 import tempfile
 from pathlib import Path
 
+from mapfeat._batchcli import add_batch_arguments, batch_drives
+
 __all__ = ["HELP", "add_arguments", "run", "write_single"]
 
 HELP = "map-match every GPS trace in the store (or one --gps file) onto the road graph"
@@ -33,24 +35,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--out", metavar="OUTDIR", help="with --gps: folder for matched.parquet and route.parquet"
     )
-    parser.add_argument(
-        "--drives", metavar="ID,...", help="comma-separated drive ids (default: every drive)"
-    )
-    parser.add_argument("--engine", choices=("local", "ray"), default="local", help="batch engine")
-    parser.add_argument(
-        "--workers",
-        type=int,
-        metavar="N",
-        help="worker processes (default: cores); with --engine ray, the number of Ray actors "
-        "(default: the cluster's CPUs)",
-    )
-    parser.add_argument(
-        "--ray-address",
-        metavar="ADDR",
-        help="with --engine ray: the Ray cluster (ray://HOST:10001, HOST:6379 or auto); "
-        "default $RAY_ADDRESS, else a local Ray is started",
-    )
-    parser.add_argument("--force", action="store_true", help="re-match drives that are current")
+    add_batch_arguments(parser, redo="re-match drives that are current")
     parser.add_argument(
         "--sigma-z", type=float, metavar="M", help="GPS noise sigma in m (default: estimated)"
     )
@@ -158,15 +143,7 @@ def run(args: argparse.Namespace) -> int:
         raise InputError("--out goes with --gps; with --store the results go into the store")
     from mapfeat.match.store_job import match_store
 
-    drives = None
-    if args.drives:
-        drives = [d.strip() for d in args.drives.split(",") if d.strip()]
-        if not drives:
-            raise InputError("--drives: no drive id given")
-    if args.workers is not None and args.workers < 1:
-        raise InputError(f"--workers must be >= 1, got {args.workers}")
-    if args.ray_address and args.engine != "ray":
-        raise InputError("--ray-address goes with --engine ray")
+    drives = batch_drives(args)
     rows = match_store(
         args.store,
         args.graph,
