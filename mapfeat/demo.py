@@ -147,6 +147,10 @@ def run_demo(out: str | Path = "mapfeat-demo", quick: bool = False) -> Path:
     overrides = dict(tc.QUICK_OVERRIDES if quick else tc.DEMO_OVERRIDES)
     overrides.update(dict(size.train_overrides))
     overrides["trainer.device"] = "cpu"
+    # One torch thread, always: the automatic choice follows the machine's load, and a
+    # different thread count gives different float sums, so the demo's tables would
+    # change from run to run on the same code and seed.
+    overrides["trainer.threads"] = 1
     configs = pipeline_configs()
     out = Path(out)
     if out.exists():

@@ -236,7 +236,8 @@ class TrainerConfig:
         ``"auto"`` (CUDA when present, else CPU), ``"cpu"`` or ``"cuda"``.
     threads
         torch CPU threads; 0 (auto): torch's default, or 1 when the machine is busy
-        (load average ≥ ¾ of the cores), where OpenMP spin-waiting makes more threads
+        (load average ≥ ¾ of the cores; so auto is not reproducible from run to run:
+        set a count for bit-identical runs), where OpenMP spin-waiting makes more threads
         much slower.
     """
 
