@@ -36,7 +36,7 @@ def _hashes(root: Path) -> dict[str, str]:
 @pytest.fixture(scope="module")
 def sim(tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("sim") / "out"
-    simulate(out, SimConfig(seed=1, minutes=4, drives=2, frames=False, progress=False))
+    simulate(out, SimConfig(seed=2, minutes=4, drives=2, frames=False, progress=False))
     return out
 
 
@@ -85,12 +85,12 @@ def _drives(sim: Path) -> list[str]:
 
 def test_same_seed_gives_byte_identical_output(sim, tmp_path):
     again = tmp_path / "again"
-    simulate(again, SimConfig(seed=1, minutes=4, drives=2, frames=False, progress=False))
+    simulate(again, SimConfig(seed=2, minutes=4, drives=2, frames=False, progress=False))
     a, b = _hashes(sim), _hashes(again)
     assert a == b
     assert {"town.osm", "drives/drive_000/gps.csv", "truth/drive_001/positions.parquet"} <= set(a)
     other = tmp_path / "other"
-    simulate(other, SimConfig(seed=2, minutes=1, drives=1, frames=False, progress=False))
+    simulate(other, SimConfig(seed=3, minutes=1, drives=1, frames=False, progress=False))
     c = _hashes(other)
     assert c["drives/drive_000/can.csv"] != a["drives/drive_000/can.csv"]
 
@@ -171,6 +171,31 @@ def test_graph_is_strongly_connected_and_truth_routes_lie_on_its_edges(sim, osm,
         covered = np.zeros(len(mx), bool)
         covered[c.point[same_dir]] = True
         assert covered.all(), f"{d}: route segments {np.flatnonzero(~covered)[:5]} off the graph"
+
+
+def _road_types(osm_path: Path) -> dict[tuple[int, int], str]:
+    """(a, b) node pair -> road type (``highway``, or ``roundabout``), both directions."""
+    out = {}
+    for w in ET.parse(osm_path).getroot().iter("way"):
+        tags = {t.get("k"): t.get("v") for t in w.findall("tag")}
+        kind = "roundabout" if tags.get("junction") == "roundabout" else tags["highway"]
+        ids = [int(nd.get("ref")) for nd in w.findall("nd")]
+        for a, b in zip(ids[:-1], ids[1:], strict=True):
+            out[a, b] = out[b, a] = kind
+    return out
+
+
+def test_ten_minute_drives_cover_every_road_type(tmp_path):
+    out = tmp_path / "cover"
+    simulate(out, SimConfig(seed=3, minutes=10, drives=2, frames=False, progress=False))
+    types = _road_types(out / "town.osm")
+    every = set(types.values())
+    assert {"residential", "tertiary", "secondary", "primary", "motorway"} <= every
+    assert {"motorway_link", "roundabout"} <= every
+    for d in _drives(out):
+        ids = pd.read_csv(out / "truth" / d / "route.csv")["node_id"].to_numpy()
+        driven = {types[int(a), int(b)] for a, b in zip(ids[:-1], ids[1:], strict=True)}
+        assert driven == every, f"{d} misses {sorted(every - driven)}"
 
 
 def test_truth_features_follow_the_true_route(sim, graph):

@@ -20,6 +20,11 @@ _FIRST_TOURS = (
 )
 
 
+def road_class(way) -> str:
+    """The road type a drive must cover: ``highway``, or ``roundabout`` for its ring."""
+    return "roundabout" if way.tags.get("junction") == "roundabout" else way.highway
+
+
 def road_network(town: Town) -> nx.DiGraph:
     """The node-level drivable network of ``town``.
 
@@ -32,7 +37,8 @@ def road_network(town: Town) -> nx.DiGraph:
     G = nx.DiGraph()
     for a, b, wi in town.directed_segments():
         L = float(np.hypot(*(town.pos([b])[0] - town.pos([a])[0])))
-        G.add_edge(a, b, length=L, way=wi, time=L / (town.ways[wi].maxspeed / 3.6))
+        way = town.ways[wi]
+        G.add_edge(a, b, length=L, way=wi, cls=road_class(way), time=L / (way.maxspeed / 3.6))
     return G
 
 
@@ -44,8 +50,12 @@ def plan_route(
     The places are nodes of the areas of :data:`DESTINATION_AREAS`: first one of two
     tours over every road class (the roundabout, the primary road to the southern
     motorway end, the motorway, a ramp, back to town by a secondary road), then the areas in a random
-    order (re-permuted each round) with a random town node after every second area. Where one path ends and the next begins
-    the car may not turn back onto the segment it came on (no U-turns).
+    order (re-permuted each round) with a random town node after every second area. The
+    tour may miss a class (a random town node on a tertiary street, a motorway entered
+    from its rural end): then, before the random rounds, the chain drives one random
+    segment of each class it has not yet covered, so that the first round covers every
+    road type of the town. Where one path ends and the next begins the car may not turn
+    back onto the segment it came on (no U-turns).
 
     Parameters
     ----------
@@ -68,20 +78,45 @@ def plan_route(
     route = [cur]
     length = 0.0
     prev = None
-    plan: list[str] = []
+    plan: list[str | int] = []
     failures = stuck = 0
+    by_class: dict[str, list[tuple[int, int]]] = {}
+    for a, b, c in G.edges(data="cls"):
+        by_class.setdefault(c, []).append((a, b))
+    covered: set[str] = set()
+    top_ups = 0
+    n_tour = 0  # tour stops left at the head of ``plan``
     while length < min_length_m:
         if failures > 100:
             raise MapfeatError(f"simulate: no route found from node {cur} (town not connected)")
         if not plan and len(route) == 1:  # first round: a tour over every road class
             plan = list(_FIRST_TOURS[int(rng.integers(len(_FIRST_TOURS)))])
-        elif not plan:
+            n_tour = len(plan)
+        elif not plan and top_ups < 3 and set(by_class) - covered:
+            # end of the tour: drive the nearest segment (start node, end node) of each
+            # missed class; again if the way there had no U-turn-free path over it (rare)
+            top_ups += 1
+            t = nx.single_source_dijkstra_path_length(G, cur, weight="time")
+            for c in sorted(set(by_class) - covered):
+                a, b = min(by_class[c], key=lambda e: t.get(e[0], np.inf))
+                plan += [int(a), int(b)]
+            continue
+        if not plan:
             order = [DESTINATION_AREAS[i] for i in rng.permutation(len(DESTINATION_AREAS))]
             for k, area in enumerate(order):
                 plan += [area, "town"] if k % 2 else [area]
-        area = plan.pop(0)
-        nodes = town.anchors[area]
-        dest = int(nodes[rng.integers(len(nodes))])
+        item = plan.pop(0)
+        if isinstance(item, str) and n_tour > 0:
+            # a tour stop: the area's nearest place (by time), to keep the tour short
+            n_tour -= 1
+            t = nx.single_source_dijkstra_path_length(G, cur, weight="time")
+            nodes = [n for n in town.anchors[item] if n != cur and n in t]
+            dest = int(min(nodes, key=t.__getitem__)) if nodes else cur
+        elif isinstance(item, str):
+            nodes = town.anchors[item]
+            dest = int(nodes[rng.integers(len(nodes))])
+        else:  # a node given by the top-up
+            dest = item
         if dest == cur:
             continue
 
@@ -99,6 +134,7 @@ def plan_route(
         stuck = 0
         for a, b in zip(path[:-1], path[1:], strict=True):
             length += G[a][b]["length"]
+            covered.add(G[a][b]["cls"])
         route.extend(path[1:])
         prev = path[-2]
         cur = dest
