@@ -33,6 +33,8 @@ _EXTRACT_ONLY = {
     "grid_step_s",
     "free_flow",
     "fleet_min_samples",
+    "stop_snap_m",
+    "stop_gap_m",
 }
 
 

@@ -71,6 +71,13 @@ class ExtractConfig:
     can_max_gap_s
         CAN samples further apart than this break CAN coverage; such fix intervals are
         interpolated linearly instead.
+    stop_snap_m
+        Where CAN says the car stands and the position estimate is less than this past a
+        stop node (signal, give-way or stop sign, crossing), the stop is placed
+        ``stop_gap_m`` before the node: cars wait before such nodes, and GPS bias puts
+        them past it (see :func:`mapfeat.extract.position.stop_before_nodes`). 0: off.
+    stop_gap_m
+        How far before the node such a stop is placed.
     can_smoothing_s
         Where CAN covers the fixes, the GPS-minus-odometry residual is smoothed by a local
         linear regression over ±this many seconds (0: positions pass through the raw
@@ -92,6 +99,8 @@ class ExtractConfig:
     fleet_min_samples: int = 5
     can_max_gap_s: float = 1.0
     can_smoothing_s: float = 20.0
+    stop_snap_m: float = 5.0
+    stop_gap_m: float = 1.0
 
     def __post_init__(self) -> None:
         positive = (
@@ -111,6 +120,10 @@ class ExtractConfig:
             raise ConfigError(
                 f"ExtractConfig.can_smoothing_s must be >= 0, got {self.can_smoothing_s!r}"
             )
+        for name in ("stop_snap_m", "stop_gap_m"):
+            value = getattr(self, name)
+            if not isinstance(value, int | float) or not value >= 0:
+                raise ConfigError(f"ExtractConfig.{name} must be >= 0, got {value!r}")
         if not isinstance(self.node_pass_m, int | float) or self.node_pass_m < 0:
             raise ConfigError(f"ExtractConfig.node_pass_m must be >= 0, got {self.node_pass_m!r}")
         if not isinstance(self.heading_chord_m, int | float) or self.heading_chord_m < 0:

@@ -8,7 +8,12 @@ import pandas as pd
 from mapfeat.errors import ExtractError
 from mapfeat.extract.config import OUTPUT_COLUMNS, ExtractConfig
 from mapfeat.extract.features import features_along_route
-from mapfeat.extract.position import fix_positions, grid_positions, grid_times
+from mapfeat.extract.position import (
+    fix_positions,
+    grid_positions,
+    grid_times,
+    stop_before_nodes,
+)
 from mapfeat.extract.route import build_route
 
 __all__ = ["extract_drive", "empty_features"]
@@ -168,15 +173,21 @@ def extract_drive(
         t0 = t[0]
         sec = (t - t0) / 1e6
         if can_t is not None and len(can_t) >= 2:
-            sg, _ = grid_positions(
-                sec,
-                s_fix,
-                (tg - t0) / 1e6,
-                (can_t - t0) / 1e6,
-                can_v,
-                config.can_max_gap_s,
-                config.can_smoothing_s,
+            tgs, cts = (tg - t0) / 1e6, (can_t - t0) / 1e6
+            sg, cov = grid_positions(
+                sec, s_fix, tgs, cts, can_v, config.can_max_gap_s, config.can_smoothing_s
             )
+            if config.stop_snap_m > 0 and cov.any():
+                stop_node = (
+                    np.asarray(graph.node_traffic_signals, bool)
+                    | np.asarray(graph.node_give_way, bool)
+                    | np.asarray(graph.node_stop, bool)
+                    | np.asarray(graph.node_crossing, bool)
+                )[R.node_index]
+                v_grid = np.where(cov, np.interp(tgs, cts, can_v), np.nan)
+                sg = stop_before_nodes(
+                    tgs, sg, v_grid, R.node_s[stop_node], config.stop_snap_m, config.stop_gap_m
+                )
         else:
             sg, _ = grid_positions(sec, s_fix, (tg - t0) / 1e6)
         sg = np.clip(sg, 0.0, R.length)  # smoothing may reach past the route's ends
