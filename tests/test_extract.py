@@ -755,7 +755,7 @@ def test_cli_extract(tmp_path, corridor, capsys):
     assert (
         rc == 2
         and err[-1].startswith("mapfeat extract: error:")
-        and "not a graph folder" in err[-1]
+        and f"{tmp_path / 'nope'}: graph folder not found" in err[-1]
     )
     rc = main(["extract", "--graph", str(gdir), "--store", str(store.root), "--drives", "zzz"])
     assert rc == 2 and "has no matched data" in capsys.readouterr().err

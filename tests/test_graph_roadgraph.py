@@ -167,6 +167,25 @@ def test_empty_table():
         RoadGraph.from_tables(pd.DataFrame({"u": [], "v": [], "geometry": []}))
 
 
+def test_load_from_a_uri_equals_load_from_the_path(tmp_path):
+    from mapfeat.graph.folder import graph_digest
+
+    g = plus_graph()
+    out = g.save(tmp_path / "my graph")  # a space: the URI escapes it
+    by_path, by_uri = RoadGraph.load(out), RoadGraph.load(out.as_uri())
+    for name in ("edge_id", "edge_u", "edge_v", "geom_offsets", "out_edges", "node_give_way"):
+        np.testing.assert_array_equal(getattr(by_uri, name), getattr(by_path, name))
+    np.testing.assert_array_equal(by_uri.geom_xy, by_path.geom_xy)
+    assert by_uri.crs == by_path.crs
+    assert graph_digest(out.as_uri()) == graph_digest(out)
+    (out / "nodes.parquet").unlink()
+    for where in (out, out.as_uri()):
+        with pytest.raises(InputError, match=r"not a graph folder \(nodes.parquet missing\)"):
+            RoadGraph.load(where)
+    with pytest.raises(InputError, match="graph folder not found"):
+        RoadGraph.load(tmp_path / "none")
+
+
 def test_save_load_roundtrip_and_duckdb(tmp_path):
     g = plus_graph()
     out = g.save(tmp_path / "g")

@@ -204,6 +204,24 @@ def test_local_two_workers_same_bytes_as_one(base, local1):
     assert _partition_files(store) == _partition_files(local1)
 
 
+def test_graph_and_store_given_as_uris_same_bytes(base, local1, tmp_path, capsys):
+    # workers on other machines read the graph like the store: from a URI (file:// here)
+    store = _copy_store(base, "uris")
+    g_uri, s_uri = Path(base["graph"]).as_uri(), store.as_uri()
+    assert main(["match", "--graph", g_uri, "--store", s_uri, "--workers", "2"]) == 0
+    assert main(["extract", "--graph", g_uri, "--store", s_uri, "--workers", "2"]) == 0
+    _assert_same(local1, store)
+    # the graph's fingerprint does not depend on how it is named: by path, all current
+    assert {r["status"] for r in match_store(store, base["graph"], workers=1)} == {"skipped"}
+    assert {r["status"] for r in extract_store(store, base["graph"], workers=1)} == {"skipped"}
+    capsys.readouterr()
+    nowhere = (tmp_path / "no graph").as_uri()
+    assert main(["match", "--graph", nowhere, "--store", s_uri, "--workers", "1"]) == 2
+    assert main(["extract", "--graph", nowhere, "--store", s_uri, "--workers", "1"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("not a graph folder (edges.parquet missing)") == 2
+
+
 def test_local_pool_loads_graph_once_per_worker(base, tmp_path):
     store = _copy_store(base, "local_count")
     make = functools.partial(counting_state, str(tmp_path), _match_state(base, store))

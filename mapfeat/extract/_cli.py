@@ -23,7 +23,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         The verb's sub-parser.
     """
     parser.add_argument(
-        "--graph", required=True, metavar="DIR", help="graph folder (mapfeat graph)"
+        "--graph",
+        required=True,
+        metavar="DIR",
+        help="graph folder (mapfeat graph): a path or a URI (file:///..., s3://...)",
     )
     parser.add_argument("--store", required=True, metavar="STORE", help="feature store")
     add_batch_arguments(parser, redo="recompute drives that are current")

@@ -30,13 +30,10 @@ STAGE = "extract"
 _FEATURE_CODE = "features-v1"
 
 
-def _graph_info(graph_dir: Path) -> dict:
-    from mapfeat.store import file_info
+def _graph_info(graph_dir: str | os.PathLike) -> dict:
+    from mapfeat.graph.folder import graph_digest
 
-    return {
-        f: file_info(graph_dir / f, base=graph_dir)["sha256"]
-        for f in ("edges.parquet", "nodes.parquet", "meta.json")
-    }
+    return graph_digest(graph_dir)
 
 
 def _part_fp(store, table: str, drive_id: str) -> str | None:
@@ -277,10 +274,10 @@ def extract_store(
     store = Store(store_root)
     if not store.exists():
         raise InputError(f"{store_root}: store not found")
-    graph_dir = Path(graph_dir)
-    for f in ("edges.parquet", "nodes.parquet", "meta.json"):
-        if not (graph_dir / f).is_file():
-            raise InputError(f"{graph_dir}: not a graph folder ({f} missing)")
+    from mapfeat.graph.folder import check_graph_folder, is_uri
+
+    graph_dir = os.fspath(graph_dir) if is_uri(os.fspath(graph_dir)) else Path(graph_dir)
+    check_graph_folder(graph_dir)
     matched = set(store.drive_ids("matched")) & set(store.drive_ids("route"))
     if drives is None:
         if not matched:

@@ -153,13 +153,15 @@ def write_geoparquet(
     )
 
 
-def read_geoparquet(path: str | os.PathLike):
+def read_geoparquet(path: str | os.PathLike, data: bytes | None = None):
     """Read a (Geo)Parquet file; the primary geometry column is returned as ``geometry``.
 
     Parameters
     ----------
     path
-        The file.
+        The file (named in errors).
+    data
+        The file's bytes, already read (e.g. from a URI); then ``path`` is not opened.
 
     Returns
     -------
@@ -175,11 +177,11 @@ def read_geoparquet(path: str | os.PathLike):
     import pyarrow as pa
     import pyarrow.parquet as pq
 
-    p = Path(path)
-    if not p.is_file():
+    p = path if data is not None else Path(path)
+    if data is None and not p.is_file():
         raise InputError(f"{p}: no such file")
     try:
-        table = pq.read_table(str(p))
+        table = pq.read_table(pa.BufferReader(data) if data is not None else str(p))
     except (pa.ArrowException, OSError) as exc:
         raise InputError(
             f"{p}: not a readable Parquet file ({' '.join(str(exc).split())})"

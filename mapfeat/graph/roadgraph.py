@@ -717,7 +717,8 @@ class RoadGraph:
         Parameters
         ----------
         path
-            The folder written by :meth:`save` or ``mapfeat graph``.
+            The folder written by :meth:`save` or ``mapfeat graph``: a local path, or a
+            URI that pyarrow's filesystems open (``file:///…``, ``s3://…``).
 
         Returns
         -------
@@ -729,30 +730,34 @@ class RoadGraph:
         InputError
             The folder or one of its files is missing or unreadable.
         """
+        from mapfeat.graph.folder import check_graph_folder, is_uri, read_graph_file
         from mapfeat.graph.geoparquet import read_geoparquet
 
-        root = Path(path)
-        if not root.is_dir():
-            raise InputError(f"{root}: graph folder not found")
-        for f in ("edges.parquet", "nodes.parquet", "meta.json"):
-            if not (root / f).is_file():
-                raise InputError(f"{root}: not a graph folder ({f} missing)")
+        check_graph_folder(path)
+        remote = is_uri(path)
+        root = str(path).rstrip("/") if remote else Path(path)
         try:
-            meta = json.loads((root / "meta.json").read_text())
-        except (OSError, ValueError) as exc:
-            raise InputError(f"{root / 'meta.json'}: unreadable ({exc})") from None
+            meta = json.loads(read_graph_file(path, "meta.json"))
+        except ValueError as exc:
+            raise InputError(f"{root}/meta.json: unreadable ({exc})") from None
         if int(meta.get("version", 0)) > FORMAT_VERSION:
             raise InputError(
                 f"{root}: graph format version {meta.get('version')} is newer than this "
                 f"mapfeat reads ({FORMAT_VERSION})"
             )
-        nodes = read_geoparquet(root / "nodes.parquet").drop_columns(["geometry"])  # has lon/lat
+
+        def table(name: str):
+            if remote:  # a URI: read the bytes once, parse from memory
+                return read_geoparquet(f"{root}/{name}", read_graph_file(path, name))
+            return read_geoparquet(root / name)
+
+        nodes = table("nodes.parquet").drop_columns(["geometry"])  # has lon/lat
         return cls.from_tables(
-            read_geoparquet(root / "edges.parquet"),
+            table("edges.parquet"),
             nodes,
             meta=meta,
             add_reverse=False,
-            source=str(root / "edges.parquet"),
+            source=f"{root}/edges.parquet",
         )
 
     def edges_table(self):

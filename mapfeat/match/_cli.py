@@ -25,7 +25,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         The verb's sub-parser.
     """
     parser.add_argument(
-        "--graph", required=True, metavar="DIR", help="graph folder (mapfeat graph)"
+        "--graph",
+        required=True,
+        metavar="DIR",
+        help="graph folder (mapfeat graph): a path or a URI (file:///..., s3://...)",
     )
     src = parser.add_mutually_exclusive_group(required=True)
     src.add_argument("--store", metavar="STORE", help="feature store: match every drive's gps")

@@ -10,6 +10,7 @@ never stops the others; a drive that succeeds again has its old error cleared.
 from __future__ import annotations
 
 import functools
+import os
 from pathlib import Path
 
 from mapfeat.errors import InputError, MatchError
@@ -26,26 +27,11 @@ MATCH_CODE = "match-v2"  # v2: stop model, along-route placement
 def graph_digest(graph_dir: str | Path) -> dict:
     """SHA-256 of the graph folder's files (the graph part of a drive's fingerprint).
 
-    Parameters
-    ----------
-    graph_dir
-        The graph folder.
-
-    Returns
-    -------
-    dict
-        File name to hex digest.
+    See :func:`mapfeat.graph.folder.graph_digest` (a local path or a URI).
     """
-    from mapfeat.store import file_info
+    from mapfeat.graph.folder import graph_digest as _digest
 
-    graph_dir = Path(graph_dir)
-    out = {}
-    for f in ("edges.parquet", "nodes.parquet", "meta.json"):
-        p = graph_dir / f
-        if not p.is_file():
-            raise InputError(f"{graph_dir}: not a graph folder ({f} missing)")
-        out[f] = file_info(p, base=graph_dir)["sha256"]
-    return out
+    return _digest(graph_dir)
 
 
 def _make_state(store_root: str, graph_dir: str, config: MatchConfig, digest: dict, force: bool):
@@ -203,7 +189,7 @@ def match_store(
     digest = graph_digest(graph_dir)
     # fail early (one line) on an unloadable graph rather than once per drive
     make_state = functools.partial(
-        _make_state, str(store_root), str(graph_dir), config, digest, bool(force)
+        _make_state, os.fspath(store_root), os.fspath(graph_dir), config, digest, bool(force)
     )
     if not drives:
         return []
