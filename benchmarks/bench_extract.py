@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import resource
 import sys
 import tempfile
@@ -229,7 +230,8 @@ def main() -> int:
         f"`.venv/bin/python benchmarks/bench_extract.py --hours {args.hours:g} --repeat {args.repeat}` "
         "(one process, one core; the best time of the repetitions for each line).",
         "",
-        "Noisy: measured on a 2-core machine shared by about 8 engineers at the time.",
+        f"Noisy: {os.cpu_count()} cores, possibly shared; load average at the end "
+        f"{tuple(round(x, 2) for x in os.getloadavg())}.",
         "",
         f"Drive: {rows} grid rows ({args.hours:g} h at 0.1 s), 1 Hz fixes, 10 Hz CAN, "
         f"route {res['route_km']} km on a grid city ({res['graph']}).",

@@ -119,7 +119,12 @@ def bench_memory(config):
     }
 
 
-def bench_simulated(hz_list=(1.0, 10.0), minutes=8.0, config=None):
+#: Simulator seeds of the simulated-drive accuracy (3 drives x 8 min each). One seed is
+#: too few: a single stop matched onto the cross road moved one seed's figure by 2 points.
+SIM_SEEDS = (7, 11, 13, 17, 19)
+
+
+def bench_simulated(hz_list=(1.0, 10.0), minutes=8.0, config=None, seeds=SIM_SEEDS):
     import tempfile
 
     from mapfeat.graph import build_graph
@@ -134,47 +139,56 @@ def bench_simulated(hz_list=(1.0, 10.0), minutes=8.0, config=None):
 
     out = {}
     for hz in hz_list:
-        with tempfile.TemporaryDirectory() as tmp:
-            simulate(tmp, SimConfig(minutes=minutes, drives=3, frames=False, seed=7, gps_hz=hz))
-            g = build_graph(Path(tmp) / "town.osm")
-            m = Matcher(g, config or MatchConfig())
-            scores = []
-            for d in sorted(os.listdir(Path(tmp) / "drives")):
-                df, _ = read_gps(Path(tmp) / "drives" / d / "gps.csv")
-                res = m.match(df)
-                sc_d = score_simulated_drive(g, res, tmp, d)
-                sc_d["floor"] = projection_floor(g, tmp, d)
-                scores.append(sc_d)
-            sc = pd.concat(scores, ignore_index=True)
-            known = sc[sc["true_edge"] >= 0]
-            mk = known[known["matched"]]
-            bins = [0, 1, 2, 3, 5, 10, 20, np.inf]
-            cut = pd.cut(known["node_dist_m"], bins, include_lowest=True)
-            miss = ~known["correct"]
-            out[f"{hz:g}Hz"] = {
-                "fixes": len(sc),
-                "on_true_edge": float(known["correct"].mean()),
-                "on_true_edge_tol": float(known["correct_tol"].mean()),
-                "node_tol_m": NODE_TOL_M,
-                "projection_floor": float(known["floor"].mean()),
-                "by_node_dist": [
-                    {
-                        "bin": str(b),
-                        "fixes": int((cut == b).sum()),
-                        "misses": int((miss & (cut == b)).sum()),
-                    }
-                    for b in cut.cat.categories
-                ],
-                "matched": float(sc["matched"].mean()),
-                "prob_ge_0.9_share": float((mk["prob"] >= 0.9).mean()),
-                "prob_ge_0.9_correct": float(mk["correct"][mk["prob"] >= 0.9].mean()),
-                "reliability": reliability(mk["prob"], mk["correct"]).to_dict("records"),
-            }
-            print(
-                f"  simulated {hz:g} Hz: on true edge {out[f'{hz:g}Hz']['on_true_edge']:.4f}"
-                f" (within {NODE_TOL_M:g} m {out[f'{hz:g}Hz']['on_true_edge_tol']:.4f})",
-                flush=True,
-            )
+        scores = []
+        per_seed = {}
+        for seed in seeds:
+            with tempfile.TemporaryDirectory() as tmp:
+                cfg = SimConfig(minutes=minutes, drives=3, frames=False, seed=seed, gps_hz=hz)
+                simulate(tmp, cfg)
+                g = build_graph(Path(tmp) / "town.osm")
+                m = Matcher(g, config or MatchConfig())
+                seed_scores = []
+                for d in sorted(os.listdir(Path(tmp) / "drives")):
+                    df, _ = read_gps(Path(tmp) / "drives" / d / "gps.csv")
+                    res = m.match(df)
+                    sc_d = score_simulated_drive(g, res, tmp, d)
+                    sc_d["floor"] = projection_floor(g, tmp, d)
+                    seed_scores.append(sc_d)
+                ss = pd.concat(seed_scores, ignore_index=True)
+                per_seed[seed] = float(ss.loc[ss["true_edge"] >= 0, "correct"].mean())
+                scores.append(ss)
+        sc = pd.concat(scores, ignore_index=True)
+        known = sc[sc["true_edge"] >= 0]
+        mk = known[known["matched"]]
+        bins = [0, 1, 2, 3, 5, 10, 20, np.inf]
+        cut = pd.cut(known["node_dist_m"], bins, include_lowest=True)
+        miss = ~known["correct"]
+        out[f"{hz:g}Hz"] = {
+            "fixes": len(sc),
+            "seeds": list(seeds),
+            "on_true_edge_per_seed": per_seed,
+            "on_true_edge": float(known["correct"].mean()),
+            "on_true_edge_tol": float(known["correct_tol"].mean()),
+            "node_tol_m": NODE_TOL_M,
+            "projection_floor": float(known["floor"].mean()),
+            "by_node_dist": [
+                {
+                    "bin": str(b),
+                    "fixes": int((cut == b).sum()),
+                    "misses": int((miss & (cut == b)).sum()),
+                }
+                for b in cut.cat.categories
+            ],
+            "matched": float(sc["matched"].mean()),
+            "prob_ge_0.9_share": float((mk["prob"] >= 0.9).mean()),
+            "prob_ge_0.9_correct": float(mk["correct"][mk["prob"] >= 0.9].mean()),
+            "reliability": reliability(mk["prob"], mk["correct"]).to_dict("records"),
+        }
+        print(
+            f"  simulated {hz:g} Hz: on true edge {out[f'{hz:g}Hz']['on_true_edge']:.4f}"
+            f" (within {NODE_TOL_M:g} m {out[f'{hz:g}Hz']['on_true_edge_tol']:.4f})",
+            flush=True,
+        )
     return out
 
 
@@ -317,7 +331,7 @@ def _markdown(res, periods) -> str:
         "",
         "Command: `.venv/bin/python benchmarks/bench_match.py`. Machine: shared 2-core VM, "
         f"load average {tuple(round(x, 1) for x in res['machine']['loadavg'])} "
-        "(other engineers' jobs running): timings are noisy, accuracy is exact.",
+        "(possibly other jobs running): timings are noisy, accuracy is exact.",
         "",
         "## Kubička dev tracks (1 Hz)",
         "",
@@ -371,6 +385,11 @@ def _markdown(res, periods) -> str:
                 f"{v['projection_floor']:.4f}; prob ≥ 0.9 on {v['prob_ge_0.9_share']:.1%} of "
                 f"fixes, of which {v['prob_ge_0.9_correct']:.1%} on the true edge"
             )
+            if "on_true_edge_per_seed" in v:
+                lines.append(
+                    "  - strict per seed (3 drives x 8 min each): "
+                    + ", ".join(f"{k}: {x:.4f}" for k, x in v["on_true_edge_per_seed"].items())
+                )
             lines += [
                 "",
                 "  | true position to the nearest node (m, along the route) | fixes | misses |",

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import platform
 import resource
 import shutil
@@ -83,7 +84,8 @@ def main() -> None:
     meta = {
         "machine": platform.processor() or platform.machine(),
         "python": platform.python_version(),
-        "note": "2 shared cores, ~8 engineers working at once: timings are noisy (upper bounds)",
+        "note": f"{os.cpu_count()} cores, possibly shared; load average at the end "
+        f"{tuple(round(x, 2) for x in os.getloadavg())}: timings are noisy (upper bounds)",
         "peak_rss_mb": round(peak_mb, 1),
         "minutes_run": args.minutes,
     }
