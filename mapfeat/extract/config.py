@@ -71,6 +71,10 @@ class ExtractConfig:
     can_max_gap_s
         CAN samples further apart than this break CAN coverage; such fix intervals are
         interpolated linearly instead.
+    can_smoothing_s
+        Where CAN covers the fixes, the GPS-minus-odometry residual is smoothed by a local
+        linear regression over ±this many seconds (0: positions pass through the raw
+        fixes exactly).
     stop_snap_m
         Where CAN says the car stands and the position estimate is less than this past a
         stop node (signal, give-way or stop sign, crossing), the stop is placed
@@ -78,10 +82,6 @@ class ExtractConfig:
         them past it (see :func:`mapfeat.extract.position.stop_before_nodes`). 0: off.
     stop_gap_m
         How far before the node such a stop is placed.
-    can_smoothing_s
-        Where CAN covers the fixes, the GPS-minus-odometry residual is smoothed by a local
-        linear regression over ±this many seconds (0: positions pass through the raw
-        fixes exactly).
     """
 
     grid_step_s: float = 0.1

@@ -73,7 +73,8 @@ def extract_drive(
     an edge) are placed along the segment's route (:func:`fix_positions`); grid times are
     the multiples of ``config.grid_step_s`` between the segment's first and last fix;
     positions there come from :func:`grid_positions` (CAN-shaped where CAN covers the
-    interval); the features from :func:`features_along_route`.
+    interval), with stops that CAN shows just past a stop node placed before it
+    (:func:`stop_before_nodes`); the features from :func:`features_along_route`.
 
     Parameters
     ----------

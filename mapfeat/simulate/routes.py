@@ -1,4 +1,4 @@
-"""Routes: chains of fastest paths between random places that cover every road type."""
+"""Routes: chains of fastest paths between places that cover every road type."""
 
 from __future__ import annotations
 
@@ -47,15 +47,16 @@ def plan_route(
 ) -> list[int]:
     """A chain of fastest paths between random places, at least ``min_length_m`` long.
 
-    The places are nodes of the areas of :data:`DESTINATION_AREAS`: first one of two
-    tours over every road class (the roundabout, the primary road to the southern
-    motorway end, the motorway, a ramp, back to town by a secondary road), then the areas in a random
-    order (re-permuted each round) with a random town node after every second area. The
-    tour may miss a class (a random town node on a tertiary street, a motorway entered
-    from its rural end): then, before the random rounds, the chain drives one random
-    segment of each class it has not yet covered, so that the first round covers every
-    road type of the town. Where one path ends and the next begins the car may not turn
-    back onto the segment it came on (no U-turns).
+    The places are nodes of the areas of :data:`DESTINATION_AREAS`. The chain starts at a
+    random town node with one of two tours over every road class (the roundabout, the
+    primary road to the southern motorway end, the motorway, a ramp, back to town by a
+    secondary road), each stop the area's nearest node by time, to keep the tour short.
+    The tour may miss a class (a town node on a tertiary street, a motorway entered from
+    its rural end): then the chain drives the nearest segment of each class not yet
+    covered, so that the first round covers every road type of the town. After that come
+    the areas in a random order (re-permuted each round), a random node of each, with a
+    random town node after every second area. Where one path ends and the next begins
+    the car may not turn back onto the segment it came on (no U-turns).
 
     Parameters
     ----------
