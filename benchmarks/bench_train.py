@@ -181,7 +181,7 @@ def main() -> int:
         "",
         "`.venv/bin/python benchmarks/bench_train.py` — 2 simulated drives through the whole",
         "pipeline, then full G + D optimisation steps (batch 16, O = 5, k = 3, 64×32 RGB",
-        "frames, 32×32 route maps). Shared 2-core machine (~8 engineers): figures are noisy;",
+        "frames, 32×32 route maps). 2-core machine, possibly shared: figures are noisy;",
         "`load avg` is the 1-minute load when the run ended. With 2 torch threads on an",
         "oversubscribed machine OpenMP spin-waiting can make steps several times slower",
         "(back to back at 01:20 UTC, load ≈ 5.5: 17.5 drivelets/s with 2 threads, 228 with 1);",
