@@ -107,6 +107,28 @@ def test_viterbi_matches_brute_force():
     np.testing.assert_allclose(post, marg[np.arange(n), state], rtol=1e-9)
 
 
+def test_posteriors_survive_underflow_of_the_scaled_messages():
+    # step 1 -> 2 only from state 0, at a cost of 2000 nats: in linear space every
+    # message from the chosen state underflows to 0, so the log-space fallback runs
+    from scipy.special import logsumexp
+
+    emit = np.array([[0.0, -1.0], [0.0, -np.inf], [-0.5, 0.0], [0.0, -0.3]])
+    trans = np.zeros((3, 2, 2))
+    trans[1] = [[-2000.0, -2001.0], [0.0, 0.0]]
+    state, seg = viterbi(emit, trans)
+    post = posteriors(emit, trans, seg, state)
+    n, k = emit.shape
+    scores = {
+        path: emit[np.arange(n), path].sum()
+        + sum(trans[t, path[t], path[t + 1]] for t in range(n - 1))
+        for path in np.ndindex(*(k,) * n)
+    }
+    total = logsumexp(list(scores.values()))
+    for t in range(n):
+        mine = [v for path, v in scores.items() if path[t] == state[t]]
+        np.testing.assert_allclose(post[t], np.exp(logsumexp(mine) - total), rtol=1e-9)
+
+
 def test_viterbi_breaks_where_no_transition():
     emit = np.array([[0.0, -1.0], [-1.0, 0.0], [0.0, -5.0], [-5.0, 0.0]])
     trans = np.zeros((3, 2, 2))

@@ -73,8 +73,9 @@ def posteriors(
     """Forward–backward posterior probability of the chosen state at each step.
 
     Runs in scaled linear space (each step's scores shifted by their maximum before
-    exponentiation, each message renormalised), falling back to log space on a step
-    whose scaled message underflows.
+    exponentiation, the next step's emission folded into each transition, each message
+    renormalised), falling back to log space on a step whose scaled message underflows,
+    or whose forward and backward messages have no overlap left.
 
     Parameters
     ----------
@@ -98,6 +99,9 @@ def posteriors(
         tmax = trans.max(axis=(1, 2), keepdims=True)
         tmax[~np.isfinite(tmax)] = 0.0
         tr = np.exp(trans - tmax)
+        # fold the next step's emission into each transition, once for all steps, so
+        # that each step of the two passes below is one matrix-vector product
+        tr *= em[1:, None, :]
     else:
         tr = np.zeros((0, k, k))
     new_seg = np.empty(n, dtype=bool)
@@ -110,31 +114,40 @@ def posteriors(
         if new_seg[t]:
             a = em[t] / em[t].sum()
         else:
-            a = (a @ tr[t - 1]) * em[t]
+            a = a @ tr[t - 1]
             z = a.sum()
             if not z > 0:
                 a = _log_forward(_log(alpha[t - 1]), trans[t - 1], emit[t])
             else:
                 a /= z
         alpha[t] = a
-    post = np.empty(n)
+    beta = np.empty((n, k))
     b = np.ones(k)
-    p = alpha[n - 1] * b
-    post[n - 1] = p[state[n - 1]] / p.sum()
+    beta[n - 1] = b
     for t in range(n - 2, -1, -1):
         if new_seg[t + 1]:
             b = np.ones(k)
         else:
-            nb = tr[t] @ (em[t + 1] * b)
+            nb = tr[t] @ b
             z = nb.sum()
             if not z > 0:
                 nb = _log_backward(_log(b), trans[t], emit[t + 1])
             else:
                 nb /= z
             b = nb
-        p = alpha[t] * b
-        z = p.sum()
-        post[t] = p[state[t]] / z if z > 0 else 0.0
+        beta[t] = b
+    p = alpha * beta
+    z = p.sum(axis=1)
+    ok = z > 0
+    post = np.where(ok, p[np.arange(n), state] / np.where(ok, z, 1.0), 0.0)
+    # Where alpha has its mass only on states whose scaled backward message underflowed
+    # (a move that costs hundreds of nats, from the only state possible), the product
+    # is 0: take that step's posterior in log space from the next step's message.
+    for t in np.flatnonzero(~ok).tolist():
+        if t + 1 < n and not new_seg[t + 1]:
+            with np.errstate(divide="ignore"):
+                lb = _lse(trans[t] + (emit[t + 1] + _log(beta[t + 1]))[None, :], axis=1)
+            post[t] = _normalise_log(_log(alpha[t]) + lb)[state[t]]
     return np.clip(post, 0.0, 1.0)
 
 
