@@ -184,3 +184,28 @@ def test_rerun_sweeps_a_fresh_temp_file_of_a_killed_writer(stores, tmp_path):
     assert rc == 0
     assert not left.exists()
     assert alive.exists()  # a live writer's temp file is never touched
+
+
+def test_a_finished_job_sweeps_dead_writers_temp_files_of_current_drives(stores, tmp_path):
+    # the drive is current (not written again); the job still removes the temp file a
+    # killed worker left in its partition once all of the job's workers are gone
+    store = tmp_path / "s"
+    shutil.copytree(stores["clean"], store)
+    d = Store(store).drive_ids("features")[0]
+    child = subprocess.Popen([sys.executable, "-c", "pass"])
+    child.wait()
+    host = socket.gethostname().replace(".", "_")
+    name = "0123456789abcdef0123456789abcdef"
+    left = {
+        t: store / t / f"drive_id={d}" / f".part-0.parquet.{host}.{child.pid}.{name}.tmp"
+        for t in ("matched", "route", "features/v1")
+    }
+    for p in left.values():
+        p.write_bytes(b"PAR1 killed mid-write")
+    alive = left["route"].with_name(f".part-0.parquet.{host}.{os.getpid()}.{name}.tmp")
+    alive.write_bytes(b"PAR1 being written by a live process")
+    g = str(stores["graph"])
+    assert main(["match", "--graph", g, "--store", str(store), "--workers", "1"]) == 0
+    assert main(["extract", "--graph", g, "--store", str(store), "--workers", "1"]) == 0
+    assert not any(p.exists() for p in left.values())
+    assert alive.exists()

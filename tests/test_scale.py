@@ -255,7 +255,9 @@ def test_local_pool_dead_worker_retried_then_error(base, local1, tmp_path):
     assert {r["status"] for r in again if r["drive_id"] != "drive_002"} == {"skipped"}
     assert [r["status"] for r in extract_store(store, base["graph"], workers=2)] == ["ok"] * 6
     _assert_same(local1, store)
-    assert _partition_files(store) == _partition_files(local1)
+    mine, ref = _partition_files(store), _partition_files(local1)
+    extra = {t: sorted(set(mine[t]) ^ set(ref[t])) for t in ref}
+    assert mine == ref, f"files differ from the undisturbed store: {extra}"
 
 
 # ---------------------------------------------------------------- Ray engine

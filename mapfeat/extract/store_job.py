@@ -317,6 +317,8 @@ def extract_store(
     finally:
         if tmpdir is not None:
             shutil.rmtree(tmpdir, ignore_errors=True)
+    for d in todo:  # every worker is gone now: temp files of one killed mid-write can go
+        store.sweep_temp("features", d)
     for row in rows:
         if row.get("status") == "error":
             try:

@@ -202,6 +202,10 @@ def match_store(
         desc="match",
         ray_address=ray_address,
     )
+    # Every worker is gone now: temp files of one killed mid-write can go.
+    for d in drives:
+        for table in ("route", "matched"):
+            store.sweep_temp(table, d)
     # A task records its own failure; a worker that died (killed, out of memory) could not.
     for row in rows:
         if row.get("status") == "error":

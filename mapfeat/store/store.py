@@ -248,6 +248,21 @@ class Store:
             return self.remote.uri_of(self._key(table, drive_id))
         return partition_dir(self.root, table, drive_id) / DATA_FILE
 
+    def sweep_temp(self, table: str, drive_id: str) -> None:
+        """Delete the temp files that dead writers left in one drive's partition.
+
+        A worker killed mid-write (out of memory, or a sibling whose death broke the
+        process pool) leaves its hidden temp file; readers never see it, and the next
+        write of the partition removes it. Batch jobs call this for every drive when
+        all their workers are gone, so that a finished job leaves none behind, even for a
+        drive that was not written again (current, or failed).
+        """
+        if self.remote is not None:
+            folder = str(PurePosixPath(self._key(table, drive_id)).parent)
+            self._remote._remove_stale_temp(folder)
+            return
+        _remove_stale_temp(partition_dir(self.root, table, drive_id))
+
     def drive_ids(self, table: str) -> list[str]:
         """Drives that have a partition in ``table`` (sorted; strings, never ints).
 
