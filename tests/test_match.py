@@ -690,6 +690,9 @@ def test_cli_ray_address_goes_with_ray_and_reaches_the_engine(tmp_path, capsys, 
         def drive_ids(self, table):
             return ["d1"]
 
+        def sweep_temp(self, table, drive_id):
+            pass
+
     import mapfeat.store
 
     monkeypatch.setattr(mapfeat.store, "Store", FakeStore)
