@@ -146,7 +146,8 @@ def main() -> int:
     args = ap.parse_args()
 
     from mapfeat.extract import ExtractConfig, extract_drive, features_along_route
-    from mapfeat.extract.store_job import _graph_info, _make_state, _task
+    from mapfeat.extract.store_job import _make_state, _task
+    from mapfeat.graph.folder import graph_digest
     from mapfeat.store import Store
 
     g = grid_city()
@@ -166,7 +167,7 @@ def main() -> int:
             str(gdir),
             cfg,
             None,
-            {"graph_info": _graph_info(gdir), "graph_dir": str(gdir), "force": True},
+            {"graph_info": graph_digest(gdir), "graph_dir": str(gdir), "force": True},
         )
         graph = state["graph"]
 

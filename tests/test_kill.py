@@ -166,18 +166,27 @@ def test_killed_jobs_rerun_to_the_clean_store(stores):
     assert sum(f[4] is None for f in figures) >= 2 * KILLS_PER_VERB - 1, figures
 
 
+def _writer_temp_names() -> tuple[str, str]:
+    """Temp names of ``part-0.parquet`` (the store's naming) written on this host by a
+    process that is gone now (a finished child's pid) and by this live process."""
+    child = subprocess.Popen([sys.executable, "-c", "pass"])
+    child.wait()
+    host = socket.gethostname().replace(".", "_")
+    return (
+        f".part-0.parquet.{host}.{child.pid}.0123456789abcdef0123456789abcdef.tmp",
+        f".part-0.parquet.{host}.{os.getpid()}.fedcba9876543210fedcba9876543210.tmp",
+    )
+
+
 def test_rerun_sweeps_a_fresh_temp_file_of_a_killed_writer(stores, tmp_path):
     store = tmp_path / "s"
     shutil.copytree(stores["clean"], store)
     d = Store(store).drive_ids("matched")[0]
-    # A writer on this host that is gone now: a finished child process's pid.
-    child = subprocess.Popen([sys.executable, "-c", "pass"])
-    child.wait()
-    host = socket.gethostname().replace(".", "_")
+    dead, live = _writer_temp_names()
     pdir = store / "matched" / f"drive_id={d}"
-    left = pdir / f".part-0.parquet.{host}.{child.pid}.0123456789abcdef0123456789abcdef.tmp"
+    left = pdir / dead
     left.write_bytes(b"PAR1 killed mid-write")
-    alive = pdir / f".part-0.parquet.{host}.{os.getpid()}.fedcba9876543210fedcba9876543210.tmp"
+    alive = pdir / live
     alive.write_bytes(b"PAR1 being written by a live process")
     rc = main(["match", "--graph", str(stores["graph"]), "--store", str(store), "--workers", "1",
                "--force", "--drives", d])  # fmt: skip
@@ -192,17 +201,11 @@ def test_a_finished_job_sweeps_dead_writers_temp_files_of_current_drives(stores,
     store = tmp_path / "s"
     shutil.copytree(stores["clean"], store)
     d = Store(store).drive_ids("features")[0]
-    child = subprocess.Popen([sys.executable, "-c", "pass"])
-    child.wait()
-    host = socket.gethostname().replace(".", "_")
-    name = "0123456789abcdef0123456789abcdef"
-    left = {
-        t: store / t / f"drive_id={d}" / f".part-0.parquet.{host}.{child.pid}.{name}.tmp"
-        for t in ("matched", "route", "features/v1")
-    }
+    dead, live = _writer_temp_names()
+    left = {t: store / t / f"drive_id={d}" / dead for t in ("matched", "route", "features/v1")}
     for p in left.values():
         p.write_bytes(b"PAR1 killed mid-write")
-    alive = left["route"].with_name(f".part-0.parquet.{host}.{os.getpid()}.{name}.tmp")
+    alive = left["route"].with_name(live)
     alive.write_bytes(b"PAR1 being written by a live process")
     g = str(stores["graph"])
     assert main(["match", "--graph", g, "--store", str(store), "--workers", "1"]) == 0

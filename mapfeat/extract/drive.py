@@ -179,12 +179,13 @@ def extract_drive(
                 sec, s_fix, tgs, cts, can_v, config.can_max_gap_s, config.can_smoothing_s
             )
             if config.stop_snap_m > 0 and cov.any():
+                nodes = R.node_index  # the route's nodes only, not the whole graph's
                 stop_node = (
-                    np.asarray(graph.node_traffic_signals, bool)
-                    | np.asarray(graph.node_give_way, bool)
-                    | np.asarray(graph.node_stop, bool)
-                    | np.asarray(graph.node_crossing, bool)
-                )[R.node_index]
+                    np.asarray(graph.node_traffic_signals, bool)[nodes]
+                    | np.asarray(graph.node_give_way, bool)[nodes]
+                    | np.asarray(graph.node_stop, bool)[nodes]
+                    | np.asarray(graph.node_crossing, bool)[nodes]
+                )
                 v_grid = np.where(cov, np.interp(tgs, cts, can_v), np.nan)
                 sg = stop_before_nodes(
                     tgs, sg, v_grid, R.node_s[stop_node], config.stop_snap_m, config.stop_gap_m

@@ -30,12 +30,6 @@ STAGE = "extract"
 _FEATURE_CODE = "features-v1"
 
 
-def _graph_info(graph_dir: str | os.PathLike) -> dict:
-    from mapfeat.graph.folder import graph_digest
-
-    return graph_digest(graph_dir)
-
-
 def _part_fp(store, table: str, drive_id: str) -> str | None:
     man = store.manifest(table, drive_id)
     if man is None:
@@ -274,7 +268,7 @@ def extract_store(
     store = Store(store_root)
     if not store.exists():
         raise InputError(f"{store_root}: store not found")
-    from mapfeat.graph.folder import check_graph_folder, is_uri
+    from mapfeat.graph.folder import check_graph_folder, graph_digest, is_uri
 
     graph_dir = os.fspath(graph_dir) if is_uri(os.fspath(graph_dir)) else Path(graph_dir)
     check_graph_folder(graph_dir)
@@ -293,7 +287,7 @@ def extract_store(
     if not todo:
         return []
     extra = {
-        "graph_info": _graph_info(graph_dir),
+        "graph_info": graph_digest(graph_dir),
         "graph_dir": os.fspath(graph_dir),
         "force": bool(force),
     }

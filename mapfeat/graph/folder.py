@@ -89,19 +89,18 @@ def graph_digest(path: str | os.PathLike) -> dict[str, str]:
         If a graph file is missing or unreadable.
     """
     check_graph_folder(path)
+    if not is_uri(path):
+        from mapfeat.store import file_info
+
+        return {f: file_info(Path(path) / f)["sha256"] for f in GRAPH_FILES}
+    fs, base = _fs(str(path))
     out = {}
     for f in GRAPH_FILES:
         h = hashlib.sha256()
         try:
-            if is_uri(path):
-                fs, base = _fs(str(path))
-                with fs.open_input_stream(f"{base}/{f}") as fh:
-                    while block := fh.read(1 << 20):
-                        h.update(block)
-            else:
-                with open(Path(path) / f, "rb") as fh:
-                    while block := fh.read(1 << 20):
-                        h.update(block)
+            with fs.open_input_stream(f"{base}/{f}") as fh:
+                while block := fh.read(1 << 20):
+                    h.update(block)
         except OSError as exc:
             raise InputError(f"{path}: cannot read {f}: {exc}") from None
         out[f] = h.hexdigest()

@@ -14,6 +14,7 @@ import os
 from pathlib import Path
 
 from mapfeat.errors import InputError, MatchError
+from mapfeat.graph.folder import graph_digest
 from mapfeat.match.config import MatchConfig
 
 __all__ = ["match_store", "STAGE", "MATCH_CODE"]
@@ -22,16 +23,6 @@ __all__ = ["match_store", "STAGE", "MATCH_CODE"]
 STAGE = "match"
 #: Version of the matcher's output semantics, part of every fingerprint.
 MATCH_CODE = "match-v2"  # v2: stop model, along-route placement
-
-
-def graph_digest(graph_dir: str | Path) -> dict:
-    """SHA-256 of the graph folder's files (the graph part of a drive's fingerprint).
-
-    See :func:`mapfeat.graph.folder.graph_digest` (a local path or a URI).
-    """
-    from mapfeat.graph.folder import graph_digest as _digest
-
-    return _digest(graph_dir)
 
 
 def _make_state(store_root: str, graph_dir: str, config: MatchConfig, digest: dict, force: bool):
