@@ -22,12 +22,7 @@ from mapfeat.extract import (
     features_along_route,
 )
 from mapfeat.extract.features import fit_curvature, forward_max
-from mapfeat.extract.position import (
-    fix_positions,
-    grid_positions,
-    grid_times,
-    stop_before_nodes,
-)
+from mapfeat.extract.position import fix_positions, grid_positions, grid_times
 from mapfeat.extract.route import build_route, wrap_deg
 
 CRS = "+proj=tmerc +lat_0=47.37 +lon_0=8.54 +k=1 +x_0=0 +y_0=0 +ellps=WGS84 +units=m +no_defs"
@@ -455,38 +450,6 @@ def test_positions_never_go_back_and_do_not_creep_while_stopped():
     s_out[10] += 40.0
     s2, _ = grid_positions(t_fix, s_out, tg)
     np.testing.assert_allclose(s2[tg <= 30], 100.0, atol=1e-9)
-
-
-def _stop_run(bias_m):
-    """10 m/s, a stop at true s = 99 m from t = 10 s to 40 s, then 10 m/s again; the
-    estimate is the truth plus ``bias_m``; CAN speed exact."""
-    t = np.round(np.arange(0, 601) * 0.1, 10)
-    s_true = np.where(t < 10, 9.9 * t, np.where(t <= 40, 99.0, 99.0 + 10 * (t - 40)))
-    v = np.where((t >= 10) & (t <= 40), 0.0, 10.0)
-    return t, s_true, s_true + bias_m, v
-
-
-def test_stop_past_a_stop_node_is_moved_before_it():
-    t, s_true, s_est, v = _stop_run(3.0)  # estimated standing at 102 m, node at 100 m
-    s = stop_before_nodes(t, s_est, v, np.array([100.0, 400.0]), snap_m=5.0, gap_m=1.0)
-    stop = (t >= 10) & (t <= 40)
-    np.testing.assert_allclose(s[stop], 99.0)
-    assert (np.diff(s) >= 0).all()
-    far = (t < 10 - 3.0) | (t > 40 + 3.0)  # beyond the fade: untouched
-    np.testing.assert_array_equal(s[far], s_est[far])
-    # not moved: past the node by more than snap_m, standing before it, no CAN speed,
-    # another stop node close ahead (it may be the one waited for), or a short halt
-    nodes = np.array([100.0])
-    t7, _, s7, v7 = _stop_run(7.0)
-    np.testing.assert_array_equal(stop_before_nodes(t7, s7, v7, nodes, 5.0), s7)
-    tb, _, sb, vb = _stop_run(-2.0)
-    np.testing.assert_array_equal(stop_before_nodes(tb, sb, vb, nodes, 5.0), sb)
-    nan_v = np.full(len(t), np.nan)
-    np.testing.assert_array_equal(stop_before_nodes(t, s_est, nan_v, nodes, 5.0), s_est)
-    ahead = np.array([100.0, 104.0])
-    np.testing.assert_array_equal(stop_before_nodes(t, s_est, v, ahead, 5.0), s_est)
-    short = np.where((t >= 10) & (t < 10.5), 0.0, 10.0)
-    np.testing.assert_array_equal(stop_before_nodes(t, s_est, short, nodes, 5.0), s_est)
 
 
 def test_extract_drive_waits_before_the_give_way_not_past_it(corridor):

@@ -15,6 +15,7 @@ from mapfeat.errors import ConfigError, EmptyGraphError, InputError
 from mapfeat.graph import RoadGraph
 from mapfeat.match import MatchConfig, Matcher, match_trace
 from mapfeat.match.hmm import posteriors, viterbi
+from mapfeat.match.stops import stop_before_nodes
 
 LON0, LAT0 = 8.5, 47.4
 R = 6371008.8
@@ -29,8 +30,9 @@ def lonlat(x, y):
     return lon, lat
 
 
-def make_graph(roads):
-    """Graph from ``(edge_id, u, v, [(x, y), ...], oneway)`` rows in local metres.
+def make_graph(roads, nodes=None):
+    """Graph from ``(edge_id, u, v, [(x, y), ...], oneway)`` rows in local metres, and
+    optional ``nodes`` (a ``from_tables`` nodes table: tags such as ``give_way``).
 
     Two-way rows get their reverse edge appended by ``from_tables`` (ids after the max).
     """
@@ -47,7 +49,7 @@ def make_graph(roads):
                 "highway": "residential",
             }
         )
-    return RoadGraph.from_tables(pd.DataFrame(rows))
+    return RoadGraph.from_tables(pd.DataFrame(rows), nodes)
 
 
 def make_trace(x, y, t0=0.0, dt=1.0, t=None):
@@ -699,3 +701,99 @@ def test_cli_ray_address_goes_with_ray_and_reaches_the_engine(tmp_path, capsys, 
     rows = sj.match_store(tmp_path, tmp_path, engine="ray", ray_address="ray://h:10001")
     assert rows == [{"drive_id": "d1", "status": "ok"}]
     assert seen["ray_address"] == "ray://h:10001" and seen["engine"] == "ray"
+
+
+def _stop_run(bias_m):
+    """10 m/s, a stop at true s = 99 m from t = 10 s to 40 s, then 10 m/s again; the
+    estimate is the truth plus ``bias_m``; CAN speed exact."""
+    t = np.round(np.arange(0, 601) * 0.1, 10)
+    s_true = np.where(t < 10, 9.9 * t, np.where(t <= 40, 99.0, 99.0 + 10 * (t - 40)))
+    v = np.where((t >= 10) & (t <= 40), 0.0, 10.0)
+    return t, s_true, s_true + bias_m, v
+
+
+def test_stop_past_a_stop_node_is_moved_before_it():
+    t, s_true, s_est, v = _stop_run(3.0)  # estimated standing at 102 m, node at 100 m
+    s = stop_before_nodes(t, s_est, v, np.array([100.0, 400.0]), snap_m=5.0, gap_m=1.0)
+    stop = (t >= 10) & (t <= 40)
+    np.testing.assert_allclose(s[stop], 99.0)
+    assert (np.diff(s) >= 0).all()
+    far = (t < 10 - 3.0) | (t > 40 + 3.0)  # beyond the fade: untouched
+    np.testing.assert_array_equal(s[far], s_est[far])
+    # not moved: past the node by more than snap_m, standing before it, no CAN speed,
+    # another stop node close ahead (it may be the one waited for), or a short halt
+    nodes = np.array([100.0])
+    t7, _, s7, v7 = _stop_run(7.0)
+    np.testing.assert_array_equal(stop_before_nodes(t7, s7, v7, nodes, 5.0), s7)
+    tb, _, sb, vb = _stop_run(-2.0)
+    np.testing.assert_array_equal(stop_before_nodes(tb, sb, vb, nodes, 5.0), sb)
+    nan_v = np.full(len(t), np.nan)
+    np.testing.assert_array_equal(stop_before_nodes(t, s_est, nan_v, nodes, 5.0), s_est)
+    ahead = np.array([100.0, 104.0])
+    np.testing.assert_array_equal(stop_before_nodes(t, s_est, v, ahead, 5.0), s_est)
+    short = np.where((t >= 10) & (t < 10.5), 0.0, 10.0)
+    np.testing.assert_array_equal(stop_before_nodes(t, s_est, short, nodes, 5.0), s_est)
+
+
+def _give_way_stop(seed):
+    """Two-way east-west road 0-100-200 crossed at node 1 (x = 100) by a two-way road
+    to the north, with a give-way at node 1. At 1 Hz the car drives east at 8 m/s,
+    stands 30 s at x = 99 (1 m before the line), then turns north. The fixes carry
+    white noise (2.5 m) and a receiver bias of 3 m east, 1.5 m north: the stop's fixes
+    lie past the node, towards the cross road."""
+    lon, lat = lonlat([100.0], [0.0])
+    nodes = pd.DataFrame({"node_id": [1], "lon": lon, "lat": lat, "give_way": [True]})
+    g = make_graph(
+        [
+            (0, 0, 1, [(0, 0), (100, 0)], False),
+            (1, 1, 2, [(100, 0), (200, 0)], False),
+            (2, 1, 3, [(100, 0), (100, 150)], False),
+        ],
+        nodes,
+    )
+    rng = np.random.default_rng(seed)
+    x = np.r_[np.arange(0.0, 99.0, 8.0), np.full(30, 99.0), np.full(15, 100.0)]
+    y = np.r_[np.zeros(13 + 30), 4.0 + 8.0 * np.arange(15)]
+    t = np.arange(len(x), dtype=float)
+    xs = x + 3.0 + rng.normal(0, 2.5, len(x))
+    ys = y + 1.5 + rng.normal(0, 2.5, len(x))
+    standing = np.r_[np.zeros(13, bool), np.ones(30, bool), np.zeros(15, bool)]
+    return g, make_trace(xs, ys, t=t), standing
+
+
+@pytest.mark.parametrize("seed", [1, 2, 3])
+def test_a_stop_at_a_give_way_is_placed_before_it(seed):
+    g, tr, standing = _give_way_stop(seed)
+    approach = edge_of(g, 0, 1)
+    res = match_trace(g, tr)
+    m = res.matched
+    assert res.route["edge_id"].tolist() == [approach, edge_of(g, 1, 3)]
+    on = m["edge_id"].to_numpy()[standing] == approach
+    # the smooth fit may creep off a second before the car leaves: one fix of 30
+    assert on[:-1].all()
+    off = m["offset_m"].to_numpy()[standing][on]
+    assert np.abs(off - 99.0).max() <= 1.5
+    # the rule is what does it: without it the biased stop lies past the node
+    bare = match_trace(g, tr, MatchConfig(stop_snap_m=0.0)).matched
+    assert (bare["edge_id"].to_numpy()[standing] != approach).mean() >= 0.5
+
+
+def test_no_stop_is_matched_out_and_back_onto_a_cross_road(tmp_path):
+    # simulated seed 7 at 1 Hz: in drive_001 the car waits 27 s about 7 m before a
+    # junction, the GPS bias towards the cross road. With a 40 m U-turn penalty the
+    # 27 fixes' emissions paid for a step onto the cross road and a mid-edge U-turn
+    # back (docs/match.md, "uturn_penalty_m"); no run of fixes may leave the true route
+    from mapfeat.graph import build_graph
+    from mapfeat.io import read_gps
+    from mapfeat.match.simeval import score_simulated_drive
+    from mapfeat.simulate import SimConfig, simulate
+
+    simulate(tmp_path, SimConfig(minutes=8, drives=3, frames=False, seed=7))
+    graph = build_graph(tmp_path / "town.osm")
+    m = Matcher(graph)
+    for drive in sorted(p.name for p in (tmp_path / "drives").iterdir()):
+        df, _ = read_gps(tmp_path / "drives" / drive / "gps.csv")
+        sc = score_simulated_drive(graph, m.match(df), tmp_path, drive)
+        off = (sc["true_edge"] >= 0) & sc["matched"] & sc["s_err_m"].isna()
+        runs = np.diff(np.flatnonzero(np.diff(np.r_[0, off.to_numpy().astype(int), 0])))[::2]
+        assert runs.max(initial=0) < 5, (drive, runs.max())

@@ -79,7 +79,7 @@ class ExtractConfig:
         Where CAN says the car stands and the position estimate is less than this past a
         stop node (signal, give-way or stop sign, crossing), the stop is placed
         ``stop_gap_m`` before the node: cars wait before such nodes, and GPS bias puts
-        them past it (see :func:`mapfeat.extract.position.stop_before_nodes`). 0: off.
+        them past it (see :func:`mapfeat.match.stops.stop_before_nodes`). 0: off.
     stop_gap_m
         How far before the node such a stop is placed.
     """

@@ -8,13 +8,9 @@ import pandas as pd
 from mapfeat.errors import ExtractError
 from mapfeat.extract.config import OUTPUT_COLUMNS, ExtractConfig
 from mapfeat.extract.features import features_along_route
-from mapfeat.extract.position import (
-    fix_positions,
-    grid_positions,
-    grid_times,
-    stop_before_nodes,
-)
+from mapfeat.extract.position import fix_positions, grid_positions, grid_times
 from mapfeat.extract.route import build_route
+from mapfeat.match.stops import stop_before_nodes
 
 __all__ = ["extract_drive", "empty_features"]
 

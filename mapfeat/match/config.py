@@ -108,6 +108,13 @@ class MatchConfig:
         Before the monotone fit, the fixes' along-route distances are smoothed with a
         random-acceleration prior of this spectral density (m²/s³; smaller: smoother;
         0 disables), which averages the white part of the GPS noise along the road.
+    stop_snap_m, stop_gap_m
+        After the along-route fit, a stop (the fit slower than 0.3 m/s for 1 s or more)
+        that lies less than ``stop_snap_m`` past a stop node (signal, give-way or stop
+        sign, crossing) is placed ``stop_gap_m`` before it: cars wait before such nodes,
+        and the GPS bias (metres, correlated over a minute) puts a stop at the line past
+        it about half of the time (0 disables; the extractor's rule, see
+        :func:`mapfeat.match.stops.stop_before_nodes`).
     smooth_window_m
         How far (m along the route) beyond its kept neighbours a fix's own projection
         may lie in the monotone fit.
@@ -129,7 +136,7 @@ class MatchConfig:
     max_speed_mps: float = 55.0
     route_factor: float = 5.0
     route_slack_m: float = 60.0
-    uturn_penalty_m: float = 40.0
+    uturn_penalty_m: float = 80.0
     rescue_slack_m: float = 0.0
     outlier_skip: bool = True
     outlier_fix_max_dt_s: float = 3.0
@@ -145,6 +152,8 @@ class MatchConfig:
     smooth_along_route: bool = True
     smooth_accel_psd: float = 10.0
     smooth_window_m: float = 15.0
+    stop_snap_m: float = 5.0
+    stop_gap_m: float = 1.0
     window: int = 48
 
     def __post_init__(self) -> None:

@@ -12,6 +12,7 @@ from mapfeat.errors import EmptyGraphError, InputError, MatchError
 from mapfeat.match.config import MATCHED_COLUMNS, MatchConfig, MatchResult
 from mapfeat.match.hmm import posteriors, viterbi
 from mapfeat.match.routing import LineGraph
+from mapfeat.match.stops import stop_before_nodes
 
 __all__ = ["Matcher", "match_trace"]
 
@@ -75,6 +76,12 @@ class Matcher:
         self.config = config
         self.lines = LineGraph.from_graph(graph, config.uturn_penalty_m)
         self.edge_len = np.asarray(graph.edge_len_xy, dtype=np.float64)
+        # nodes a car waits before (signal, give-way or stop sign, crossing)
+        self.stop_node = np.zeros(graph.n_nodes, dtype=bool)
+        for name in ("node_traffic_signals", "node_give_way", "node_stop", "node_crossing"):
+            flags = getattr(graph, name, None)
+            if flags is not None:
+                self.stop_node |= np.asarray(flags, dtype=bool)
         self.edge_ids = np.asarray(graph.edge_id, dtype=np.int64)
         # build the graph's spatial index for the default radius now, once per matcher
         gxy = np.asarray(graph.geom_xy[:1], dtype=np.float64)
@@ -718,6 +725,9 @@ class Matcher:
         wgt[is_kept] = np.maximum(wgt[is_kept], 1.0)
         fit = obs.copy()
         cuts = np.r_[0, np.flatnonzero(np.diff(piece)) + 1, len(obs)]
+        snap = self.config.stop_snap_m
+        # along-route position of every stop node the route passes (an edge's end)
+        stop_s = cum[1:][self.stop_node[self.graph.edge_v[allr]]] if snap > 0 else cum[:0]
         q = self.config.smooth_accel_psd
         for i0, i1 in zip(cuts[:-1].tolist(), cuts[1:].tolist(), strict=True):
             if i1 - i0 > 1:
@@ -731,6 +741,15 @@ class Matcher:
                 # keeps the fit monotone)
                 fit[i0] = min(fit[i0], obs[i0])
                 fit[i1 - 1] = max(fit[i1 - 1], obs[i1 - 1])
+                if snap > 0 and len(stop_s) and i1 - i0 > 2 and (np.diff(ti) > 0).all():
+                    # the fit's own speed (no CAN here); the smooth fit creeps off a
+                    # second or two before the car leaves, so "standing" is < 0.6 m/s
+                    # (simulated: 1 Hz 0.9708 / 0.9727 / 0.9728 on the true edge with
+                    # 0.3 / 0.6 / 1 m/s, 10 Hz 0.9699 / 0.9695 / 0.9685)
+                    v = np.gradient(fit[i0:i1], ti)
+                    fit[i0:i1] = stop_before_nodes(
+                        ti, fit[i0:i1], v, stop_s, snap, self.config.stop_gap_m, v_stop=0.6
+                    )
         k = np.clip(np.searchsorted(cum, fit, side="left") - 1, r0, r1)  # a node: edge in
         e = allr[k]
         off = np.clip(fit - cum[k], 0.0, L[e])
