@@ -238,6 +238,28 @@ def test_to_xy_roundtrip():
     )
 
 
+@pytest.mark.parametrize("lonlat", [(LON0, LAT0), (-122.4, 37.8), (151.2, -33.9), (0.0, 89.0)])
+def test_local_crs_pipeline_matches_from_crs(lonlat):
+    """The directly built pipeline of a local_crs projection gives from_crs's numbers."""
+    from pyproj import Transformer
+
+    from mapfeat.graph.roadgraph import _LOCAL_CRS, _wgs84_transformers, local_crs
+
+    crs = local_crs(*lonlat)
+    assert _LOCAL_CRS.fullmatch(crs)  # the fast path is the one tested
+    fwd, inv = _wgs84_transformers(crs)
+    ref_fwd = Transformer.from_crs("EPSG:4326", crs, always_xy=True)
+    ref_inv = Transformer.from_crs(crs, "EPSG:4326", always_xy=True)
+    rng = np.random.default_rng(1)
+    lon = np.r_[lonlat[0] + rng.uniform(-0.5, 0.5, 500), rng.uniform(-180, 180, 100)]
+    lat = np.r_[
+        np.clip(lonlat[1] + rng.uniform(-0.5, 0.5, 500), -90, 90), rng.uniform(-90, 90, 100)
+    ]
+    x, y = ref_fwd.transform(lon, lat)
+    np.testing.assert_array_equal(fwd.transform(lon, lat), (x, y))
+    np.testing.assert_array_equal(inv.transform(x, y), ref_inv.transform(x, y))
+
+
 def random_graph(rng: np.random.Generator, n_edges: int = 300) -> RoadGraph:
     pts = rng.uniform(-800, 800, size=(n_edges, 2))
     geoms, us, vs = [], [], []

@@ -12,6 +12,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import re
 import shutil
 import tempfile
 from pathlib import Path
@@ -73,6 +74,40 @@ def local_crs(lon0: float, lat0: float) -> str:
     return (
         f"+proj=tmerc +lat_0={round(float(lat0), 6)} +lon_0={round(float(lon0), 6)} "
         "+k=1 +x_0=0 +y_0=0 +ellps=WGS84 +units=m +no_defs"
+    )
+
+
+#: The exact string :func:`local_crs` writes, with its two parameters captured.
+_LOCAL_CRS = re.compile(
+    r"\+proj=tmerc \+lat_0=(\S+) \+lon_0=(\S+) \+k=1 \+x_0=0 \+y_0=0 \+ellps=WGS84 "
+    r"\+units=m \+no_defs"
+)
+
+
+def _wgs84_transformers(crs: str):
+    """``(WGS84 -> crs, crs -> WGS84)`` pyproj transformers, lon/lat order.
+
+    ``Transformer.from_crs`` searches PROJ's database for the operation (~20 ms per
+    transformer, paid per graph and so per matched trace); for the projection
+    :func:`local_crs` writes, the operation it finds is known: degrees to radians and
+    the transverse Mercator, here built directly from that pipeline (~0.2 ms, the same
+    numbers). Any other CRS goes through ``from_crs``."""
+    from pyproj import Transformer
+
+    m = _LOCAL_CRS.fullmatch(crs.strip()) if isinstance(crs, str) else None
+    if m is None:
+        return (
+            Transformer.from_crs("EPSG:4326", crs, always_xy=True),
+            Transformer.from_crs(crs, "EPSG:4326", always_xy=True),
+        )
+    tm = f"+proj=tmerc +lat_0={m[1]} +lon_0={m[2]} +k=1 +x_0=0 +y_0=0 +ellps=WGS84"
+    return (
+        Transformer.from_pipeline(
+            f"+proj=pipeline +step +proj=unitconvert +xy_in=deg +xy_out=rad +step {tm}"
+        ),
+        Transformer.from_pipeline(
+            f"+proj=pipeline +step +inv {tm} +step +proj=unitconvert +xy_in=rad +xy_out=deg"
+        ),
     )
 
 
@@ -631,9 +666,7 @@ class RoadGraph:
         crs,
         meta,
     ) -> RoadGraph:
-        from pyproj import Transformer
-
-        fwd = Transformer.from_crs("EPSG:4326", crs, always_xy=True)
+        fwd = _wgs84_transformers(crs)[0]
         nx, ny = fwd.transform(node_lonlat[:, 0], node_lonlat[:, 1])
         gx, gy = fwd.transform(coords[:, 0], coords[:, 1])
         geom_xy = np.column_stack([gx, gy])
@@ -866,12 +899,7 @@ class RoadGraph:
     def _transformers(self):
         tr = self._cache.get("tr")
         if tr is None:
-            from pyproj import Transformer
-
-            tr = (
-                Transformer.from_crs("EPSG:4326", self.crs, always_xy=True),
-                Transformer.from_crs(self.crs, "EPSG:4326", always_xy=True),
-            )
+            tr = _wgs84_transformers(self.crs)
             self._cache["tr"] = tr
         return tr
 
