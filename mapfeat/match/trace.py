@@ -920,7 +920,9 @@ def _columns(trace: pd.DataFrame):
 
 
 def _ts_column(trace: pd.DataFrame, n: int) -> pd.Series:
-    return pd.Series(_to_datetime(trace["ts"]).to_numpy(), dtype="datetime64[us, UTC]")
+    # the Series itself, not .to_numpy(): that is an object array of Timestamps, ~8 ms
+    # to build and parse back on a few thousand fixes
+    return _to_datetime(trace["ts"]).rename(None)
 
 
 def _to_datetime(col: pd.Series) -> pd.Series:
