@@ -43,11 +43,14 @@ def viterbi(emit: np.ndarray, trans: np.ndarray) -> tuple[np.ndarray, np.ndarray
     cols = np.arange(k)
     delta = emit[0].copy()
     ends = []
+    # the loop is per-call overhead bound (K <= 16): ufunc reductions called directly,
+    # not through the ndarray method wrappers
+    vmax = np.maximum.reduce
     for t in range(n - 1):
         s = delta[:, None] + trans[t]
         b = s.argmax(axis=0)
         best = s[b, cols] + emit[t + 1]
-        if best.max() == -np.inf:
+        if vmax(best) == -np.inf:
             # break: close the current segment at t, restart from emissions at t+1
             ends.append((t, int(delta.argmax())))
             starts[t + 1] = True
@@ -110,12 +113,14 @@ def posteriors(
     alpha = np.empty((n, k))
     a = em[0] / em[0].sum()
     alpha[0] = a
+    vsum = np.add.reduce  # as in viterbi: the loops are per-call overhead bound
+    starts = new_seg.tolist()
     for t in range(1, n):
-        if new_seg[t]:
+        if starts[t]:
             a = em[t] / em[t].sum()
         else:
             a = a @ tr[t - 1]
-            z = a.sum()
+            z = vsum(a)
             if not z > 0:
                 a = _log_forward(_log(alpha[t - 1]), trans[t - 1], emit[t])
             else:
@@ -125,11 +130,11 @@ def posteriors(
     b = np.ones(k)
     beta[n - 1] = b
     for t in range(n - 2, -1, -1):
-        if new_seg[t + 1]:
+        if starts[t + 1]:
             b = np.ones(k)
         else:
             nb = tr[t] @ b
-            z = nb.sum()
+            z = vsum(nb)
             if not z > 0:
                 nb = _log_backward(_log(b), trans[t], emit[t + 1])
             else:
