@@ -8,6 +8,10 @@ import time
 import numpy as np
 import pandas as pd
 
+# scipy.optimize (isotonic_regression, imported in _smooth_along_route) takes ~0.25 s
+# to import: load it with this module, not inside the first trace matched
+import scipy.optimize  # noqa: F401
+
 from mapfeat.errors import EmptyGraphError, InputError, MatchError
 from mapfeat.match.config import MATCHED_COLUMNS, MatchConfig, MatchResult
 from mapfeat.match.hmm import posteriors, viterbi
