@@ -572,7 +572,9 @@ class Matcher:
             tgts = np.unique(ta[ta >= 0])
             bw = bound[a:b][~forced[a:b]]
             bmax = float(bw.max())
-            limit = bmax + float(L[tgts].max()) + cfg.uturn_penalty_m
+            # a route within bound has dd = route - tail + head <= bmax + L[target]; a
+            # U-turn's penalty is inside dd, so it needs no extra room in the search
+            limit = bmax + float(L[tgts].max())
             dist, _, tgt_local = lines.distances(srcs, tgts, limit, bmax)
             rowmap[srcs] = np.arange(len(srcs))
             colmap[tgts] = tgt_local
@@ -616,7 +618,7 @@ class Matcher:
             steps = need[a : a + w]
             pairs = np.column_stack([ch_edge[steps], ch_edge[steps + 1]])
             bmax = float(bound[steps].max())
-            limit = bmax + float(self.edge_len[pairs[:, 1]].max()) + self.config.uturn_penalty_m
+            limit = bmax + float(self.edge_len[pairs[:, 1]].max())  # as in _route_distances
             for s, p in zip(steps, lines.paths(pairs, limit, bmax), strict=True):
                 paths[int(s)] = p
         routes: list[list[int]] = []
