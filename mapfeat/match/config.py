@@ -109,7 +109,7 @@ class MatchConfig:
         random-acceleration prior of this spectral density (m²/s³; smaller: smoother;
         0 disables), which averages the white part of the GPS noise along the road.
     stop_snap_m, stop_gap_m
-        After the along-route fit, a stop (the fit slower than 0.3 m/s for 1 s or more)
+        After the along-route fit, a stop (the fit slower than 0.6 m/s for 1 s or more)
         that lies less than ``stop_snap_m`` past a stop node (signal, give-way or stop
         sign, crossing) is placed ``stop_gap_m`` before it: cars wait before such nodes,
         and the GPS bias (metres, correlated over a minute) puts a stop at the line past
