@@ -319,9 +319,41 @@ def main(argv=None) -> int:
     }
     OUT.mkdir(parents=True, exist_ok=True)
     (OUT / "match.json").write_text(json.dumps(results, indent=1, default=float))
+    if isinstance(results.get("simulated"), dict) and "1Hz" in results["simulated"]:
+        _plot_reliability(results["simulated"], OUT / "match_reliability.png")
     (OUT / "match.md").write_text(_markdown(results, periods))
     print(_markdown(results, periods))
     return 0
+
+
+def _plot_reliability(sim: dict, path: Path) -> None:
+    """The posterior's reliability curve on the simulated drives (1 Hz and 10 Hz)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(5, 4.5), dpi=100)
+    ax.plot([0, 1], [0, 1], color="0.6", lw=1, ls="--", label="calibrated")
+    for key, colour in (("1Hz", "tab:blue"), ("10Hz", "tab:orange")):
+        rows = [r for r in sim.get(key, {}).get("reliability", []) if r["n"] > 0]
+        if not rows:
+            continue
+        x = [r["mean_prob"] for r in rows]
+        y = [r["frac_correct"] for r in rows]
+        n = np.array([r["n"] for r in rows], dtype=float)
+        ax.plot(x, y, color=colour, lw=1)
+        ax.scatter(x, y, s=20 + 180 * np.sqrt(n / n.max()), color=colour, alpha=0.7, label=key)
+    ax.axvline(0.9, color="0.8", lw=1)
+    ax.set_xlim(0, 1.02)
+    ax.set_ylim(0, 1.02)
+    ax.set_xlabel("posterior prob of the matched edge (bin mean)")
+    ax.set_ylabel("fraction of fixes on the true edge")
+    ax.set_title("Matcher reliability, simulated drives (5 seeds)\nmarker area ~ fixes per bin")
+    ax.legend(loc="lower right")
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
 
 
 def _markdown(res, periods) -> str:
@@ -408,6 +440,8 @@ def _markdown(res, periods) -> str:
                     f"{b['frac_correct']:.3f} |"
                 )
             lines.append("")
+        if "1Hz" in res["simulated"]:
+            lines += ["Reliability curve (default, 1 Hz and 10 Hz): `match_reliability.png`.", ""]
     if "leuven" in res:
         lv = res["leuven"]
         lines += [
