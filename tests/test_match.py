@@ -617,8 +617,8 @@ def test_stop_before_a_junction_stays_on_the_approach_edge():
     # two-way east-west road 0-100-200 crossed by a two-way north-south road at x=100;
     # the car stands 6 m before the junction for 40 s at 10 Hz (jitter 2.5 m, a 3 m
     # receiver bias towards the junction, four 30 m multipath jumps). The stop must be
-    # one HMM observation: without the stop model the jitter steps "drive" loops
-    # through the junction (route 0, 3, 7, 4, 0, 3, 7, 4, 0, 1 with this seed).
+    # one HMM observation: without the stop model (and the lone-jump rule) the jitter
+    # steps "drive" loops through the junction (route 0, 3, 7, 4, 0, 3, 7, 4, 0, 1).
     g = make_graph(
         [
             (0, 0, 1, [(0, 0), (100, 0)], False),
@@ -643,8 +643,10 @@ def test_stop_before_a_junction_stays_on_the_approach_edge():
     # positions never run backwards along the route within a segment
     s = np.where(m["edge_id"] == edge_of(g, 0, 1), 0.0, 100.0) + m["offset_m"]
     assert (np.diff(s.to_numpy()) >= -1e-6).all()
-    old = match_trace(g, tr, MatchConfig(stop_radius_factor=0.0))
-    assert len(old.route) > 2  # the jitter loops the stop model removes
+    # without the stop model and the lone-jump rule (both take the jumps out of the
+    # HMM) the jitter and the jumps loop through the junction
+    old = match_trace(g, tr, MatchConfig(stop_radius_factor=0.0, outlier_fix_max_dt_s=0.0))
+    assert len(old.route) > 2
 
 
 def test_smoothing_can_be_switched_off():
@@ -797,3 +799,27 @@ def test_no_stop_is_matched_out_and_back_onto_a_cross_road(tmp_path):
         off = (sc["true_edge"] >= 0) & sc["matched"] & sc["s_err_m"].isna()
         runs = np.diff(np.flatnonzero(np.diff(np.r_[0, off.to_numpy().astype(int), 0])))[::2]
         assert runs.max(initial=0) < 5, (drive, runs.max())
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2, 3])
+def test_a_lone_jump_at_10_hz_keeps_the_path_on_its_carriageway(seed):
+    # a motorway: two one-way carriageways 17 m apart; the car drives east at 23 m/s,
+    # 10 Hz, 2.5 m noise, search radius 25 m (accuracy 3 m). One multipath fix lands
+    # 28 m north, 11 m from the westbound carriageway and out of reach of its own. The
+    # lone-jump rule takes it out of the HMM; without it the path had to pass through
+    # the westbound edge there, and with no way back it stayed there or broke (the
+    # simulated motorway at 10 Hz: 93 fixes matched 100 m away)
+    g = make_graph([(0, 0, 1, [(0, 0), (1500, 0)], True), (1, 2, 3, [(1500, 17), (0, 17)], True)])
+    rng = np.random.default_rng(seed)
+    t = np.arange(0, 50, 0.1)
+    xs = 100 + 23 * t + rng.normal(0, 2.5, len(t))
+    ys = rng.normal(0, 2.5, len(t))
+    ys[200] = 28.0
+    tr = make_trace(xs, ys, t=t)
+    tr["accuracy_m"] = 3.0
+    res = match_trace(g, tr)
+    assert res.stats["segments"] == 1
+    assert res.route["edge_id"].tolist() == [0]
+    assert (res.matched["edge_id"] == 0).all()
+    bare = match_trace(g, tr, MatchConfig(outlier_fix_max_dt_s=0.0))
+    assert (bare.matched["edge_id"] == 0).mean() < 0.9

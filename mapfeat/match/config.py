@@ -67,9 +67,8 @@ class MatchConfig:
         With ``outlier_skip``: a fix more than 6σ_z from the position the fixes just
         before and after it give for its time, while those two are closer to each
         other than to it and at most this many seconds apart, is a lone GPS jump: left
-        out of the HMM (and of thinning) and placed on the route afterwards. Only where
-        the stop model is off by sampling (either ``stop_window_s`` window holds fewer
-        than ``stop_min_fixes`` fixes: 1 Hz). 0 disables.
+        out of the HMM (and of thinning) and placed on the route afterwards, at every
+        sampling rate. 0 disables.
     spike_max_dt_s
         A kept fix whose legs to both neighbouring steps exceed 4σ_z and point the same
         way (within 45°), with the neighbours at most this many seconds apart, is a GPS

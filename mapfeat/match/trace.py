@@ -171,17 +171,9 @@ class Matcher:
             # few seconds apart, is a GPS jump: no car drives out and back that fast. It
             # is left out of the HMM (and of thinning) and placed on the route
             # afterwards, like a thinned fix (docs/match.md, step 8)
-            tw = t_s[with_c]
-            spk = _fix_spikes(tw, x[with_c], y[with_c], 6.0 * sigma, cfg.outlier_fix_max_dt_s)
-            if len(spk) and cfg.stop_window_s > 0:
-                # where the stop model sees the fix (dense traces: both of its windows
-                # hold stop_min_fixes), a lone jump at a stop is one fix of the stop's
-                # median already: the rule is for the sampling the stop model is off at
-                w = cfg.stop_window_s
-                nb = spk + 1 - np.searchsorted(tw, tw[spk] - w, side="left")
-                na = np.searchsorted(tw, tw[spk] + w, side="right") - spk
-                need = max(int(cfg.stop_min_fixes), 2)
-                spk = spk[(nb < need) | (na < need)]
+            spk = _fix_spikes(
+                t_s[with_c], x[with_c], y[with_c], 6.0 * sigma, cfg.outlier_fix_max_dt_s
+            )
             jumps = len(spk)
             if jumps:
                 with_c = np.delete(with_c, spk)
