@@ -15,13 +15,22 @@ the window at once (the reuse across consecutive steps is the distinct-sources s
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import numpy as np
 from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import dijkstra
 
-__all__ = ["LineGraph"]
+__all__ = ["LineGraph", "Pool"]
 
 _EPS = 1e-6  # zero-length edges still get a positive arc weight
+
+
+class Pool(NamedTuple):
+    """Edges to crop within (:meth:`LineGraph.pool`): their indices and bboxes."""
+
+    edges: np.ndarray
+    bbox: np.ndarray
 
 
 class LineGraph:
@@ -146,16 +155,41 @@ class LineGraph:
             (self.edge_u[b] == self.edge_v[a]) & (self.edge_v[b] == self.edge_u[a])
         )
 
-    def _crop(self, edges: np.ndarray, margin: float) -> np.ndarray:
-        """Edges whose bbox intersects the bbox of ``edges`` grown by ``margin``."""
+    def crop(self, edges: np.ndarray, margin: float, pool: Pool | None = None) -> np.ndarray:
+        """Edges whose bbox intersects the bbox of ``edges`` grown by ``margin``.
+
+        Parameters
+        ----------
+        edges
+            Edge indices.
+        margin
+            Metres.
+        pool
+            A :meth:`pool` that holds the answer (the crop of a larger box), or ``None``
+            for every edge. It gives the same answer; it only saves each window of a
+            batch the pass over every edge of a large graph.
+
+        Returns
+        -------
+        numpy.ndarray
+            Sorted edge indices.
+        """
         bb = self.bbox[edges]
         x0 = bb[:, 0].min() - margin
         y0 = bb[:, 1].min() - margin
         x1 = bb[:, 2].max() + margin
         y1 = bb[:, 3].max() + margin
-        b = self.bbox
+        b = self.bbox if pool is None else pool.bbox
         m = (b[:, 2] >= x0) & (b[:, 0] <= x1) & (b[:, 3] >= y0) & (b[:, 1] <= y1)
-        return np.flatnonzero(m)
+        return np.flatnonzero(m) if pool is None else pool.edges[m]
+
+    def pool(self, edges: np.ndarray, margin: float) -> Pool | None:
+        """The crop of ``edges`` grown by ``margin``, to crop within (see :meth:`crop`);
+        ``None`` where it holds most of the graph anyway."""
+        sub = self.crop(edges, margin)
+        if len(sub) > self.n_edges // 2:
+            return None
+        return Pool(sub, self.bbox[sub])
 
     def _local_csr(self, loc: np.ndarray) -> csr_matrix:
         n = len(loc)
@@ -173,7 +207,12 @@ class LineGraph:
         return csr_matrix((self.turn_w[idx][keep], to[keep], indptr), shape=(n, n))
 
     def distances(
-        self, sources: np.ndarray, targets: np.ndarray, limit: float, margin: float
+        self,
+        sources: np.ndarray,
+        targets: np.ndarray,
+        limit: float,
+        margin: float,
+        pool: Pool | None = None,
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Bounded distances from every source edge's end to every target edge's end.
 
@@ -188,6 +227,8 @@ class LineGraph:
             Search bound on that distance; farther pairs are ``inf``.
         margin
             Crop margin around the sources' and targets' bounding boxes, metres.
+        pool
+            As for :meth:`crop`.
 
         Returns
         -------
@@ -199,7 +240,7 @@ class LineGraph:
             Local column of each target edge (``targets`` order).
         """
         both = np.concatenate([sources, targets])
-        loc = self._crop(both, margin)
+        loc = self.crop(both, margin, pool)
         try:
             g = self._local_csr(loc)
             src_local = self._local[sources]
@@ -209,14 +250,16 @@ class LineGraph:
         dist = dijkstra(g, directed=True, indices=src_local, limit=limit)
         return dist, np.arange(len(sources)), tgt_local
 
-    def paths(self, pairs: np.ndarray, limit: float, margin: float) -> list[np.ndarray]:
+    def paths(
+        self, pairs: np.ndarray, limit: float, margin: float, pool: Pool | None = None
+    ) -> list[np.ndarray]:
         """Shortest edge sequences for given (source, target) edge pairs.
 
         Parameters
         ----------
         pairs
             ``(m, 2)`` edge indices; each target must be reachable within ``limit``.
-        limit, margin
+        limit, margin, pool
             As for :meth:`distances`.
 
         Returns
@@ -229,7 +272,7 @@ class LineGraph:
         if len(pairs) == 0:
             return []
         srcs, inv = np.unique(pairs[:, 0], return_inverse=True)
-        loc = self._crop(np.concatenate([pairs[:, 0], pairs[:, 1]]), margin)
+        loc = self.crop(np.concatenate([pairs[:, 0], pairs[:, 1]]), margin, pool)
         try:
             g = self._local_csr(loc)
             src_local = self._local[srcs]

@@ -87,6 +87,10 @@ class Matcher:
             if flags is not None:
                 self.stop_node |= np.asarray(flags, dtype=bool)
         self.edge_ids = np.asarray(graph.edge_id, dtype=np.int64)
+        # the nodes' lon/lat box, for the swapped-columns check of every trace (a pass
+        # over every node: 6 ms a trace on a 150,000-edge graph)
+        ll = np.asarray(graph.node_lonlat, dtype=np.float64)
+        self._lonlat_box = (ll.min(axis=0), ll.max(axis=0)) if len(ll) else None
         # build the graph's spatial index for the default radius now, once per matcher
         gxy = np.asarray(graph.geom_xy[:1], dtype=np.float64)
         graph.nearest_edges(gxy[:, 0], gxy[:, 1], config.search_radius_m, k=1)
@@ -120,7 +124,7 @@ class Matcher:
         vidx = np.flatnonzero(valid)
         vidx = vidx[np.argsort(ts_us[vidx], kind="stable")]
         m = len(vidx)
-        _check_not_swapped(self.graph, lat[vidx], lon[vidx])
+        _check_not_swapped(self._lonlat_box, lat[vidx], lon[vidx])
         # per valid (time-sorted) fix
         t_s = (ts_us[vidx] - (ts_us[vidx[0]] if m else 0)) / 1e6
         x, y = self.graph.to_xy(lon[vidx], lat[vidx])
@@ -555,6 +559,12 @@ class Matcher:
         rowmap = np.full(len(L), -1, dtype=np.int64)
         colmap = np.full(len(L), -1, dtype=np.int64)
         w = int(cfg.window)
+        # the crop of every window lies in the crop of the whole call: take that once,
+        # so that each window's crop does not pass over every edge of a large graph
+        pool = None
+        if ns > w and valid.any():
+            every = np.unique(np.concatenate([Ef[Ef >= 0], Et[Et >= 0]]))
+            pool = lines.pool(every, float(bound[~forced].max()))
         for a in range(0, ns, w):
             b = min(a + w, ns)
             if not valid[a:b].any():
@@ -567,7 +577,7 @@ class Matcher:
             # a route within bound has dd = route - tail + head <= bmax + L[target]; a
             # U-turn's penalty is inside dd, so it needs no extra room in the search
             limit = bmax + float(L[tgts].max())
-            dist, _, tgt_local = lines.distances(srcs, tgts, limit, bmax)
+            dist, _, tgt_local = lines.distances(srcs, tgts, limit, bmax, pool)
             rowmap[srcs] = np.arange(len(srcs))
             colmap[tgts] = tgt_local
             dd = dist[rowmap[efs[a:b]][:, :, None], colmap[ets[a:b]][:, None, :]]
@@ -606,12 +616,16 @@ class Matcher:
             need = np.flatnonzero(search)
         paths: dict[int, np.ndarray] = {}
         w = int(self.config.window)
+        pool = None  # as in _route_distances
+        if len(need) > w:
+            ends = np.unique(np.concatenate([ch_edge[need], ch_edge[need + 1]]))
+            pool = lines.pool(ends, float(bound[need].max()))
         for a in range(0, len(need), w):
             steps = need[a : a + w]
             pairs = np.column_stack([ch_edge[steps], ch_edge[steps + 1]])
             bmax = float(bound[steps].max())
             limit = bmax + float(self.edge_len[pairs[:, 1]].max())  # as in _route_distances
-            for s, p in zip(steps, lines.paths(pairs, limit, bmax), strict=True):
+            for s, p in zip(steps, lines.paths(pairs, limit, bmax, pool), strict=True):
                 paths[int(s)] = p
         routes: list[list[int]] = []
         pos = np.zeros(nk, dtype=np.int64)
@@ -1146,11 +1160,12 @@ def _route_frame(routes, edge_ids) -> pd.DataFrame:
     return pd.DataFrame({"segment": seg, "seq": seq, "edge_id": eid})
 
 
-def _check_not_swapped(graph, lat: np.ndarray, lon: np.ndarray, margin_deg: float = 0.05) -> None:
-    """Refuse a trace that lies outside the graph only because lat and lon are swapped."""
-    if len(lat) == 0 or graph.n_nodes == 0:
+def _check_not_swapped(box, lat: np.ndarray, lon: np.ndarray, margin_deg: float = 0.05) -> None:
+    """Refuse a trace that lies outside the graph's nodes' lon/lat ``box`` (``(min, max)``
+    of ``node_lonlat``; ``None``: no nodes) only because lat and lon are swapped."""
+    if len(lat) == 0 or box is None:
         return
-    (lon0, lat0), (lon1, lat1) = graph.node_lonlat.min(axis=0), graph.node_lonlat.max(axis=0)
+    (lon0, lat0), (lon1, lat1) = box
 
     def inside(la: np.ndarray, lo: np.ndarray) -> int:
         return int(
