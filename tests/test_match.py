@@ -823,3 +823,31 @@ def test_a_lone_jump_at_10_hz_keeps_the_path_on_its_carriageway(seed):
     assert (res.matched["edge_id"] == 0).all()
     bare = match_trace(g, tr, MatchConfig(outlier_fix_max_dt_s=0.0))
     assert (bare.matched["edge_id"] == 0).mean() < 0.9
+
+
+def test_crop_within_a_pool_is_the_plain_crop():
+    # a 30 x 30 grid of 20 m streets; a window's crop taken within the crop of a larger
+    # box (its batch) must be the very same edges as the crop over every edge
+    from mapfeat.match.routing import LineGraph
+
+    roads, n, k = [], 30, 0
+    for i in range(n):
+        for j in range(n):
+            a = i * n + j
+            if j + 1 < n:
+                roads.append((k, a, a + 1, [(20 * j, 20 * i), (20 * j + 20, 20 * i)], False))
+                k += 1
+            if i + 1 < n:
+                roads.append((k, a, a + n, [(20 * j, 20 * i), (20 * j, 20 * i + 20)], False))
+                k += 1
+    lines = LineGraph.from_graph(make_graph(roads), 80.0)
+    rng = np.random.default_rng(0)
+    batch = rng.choice(lines.n_edges // 12, 40, replace=False)  # the lower rows
+    pool = lines.pool(batch, 60.0)
+    assert pool is not None and len(pool.edges) < lines.n_edges
+    for _ in range(20):
+        window = rng.choice(batch, 6, replace=False)
+        margin = float(rng.uniform(0, 60))
+        np.testing.assert_array_equal(lines.crop(window, margin, pool), lines.crop(window, margin))
+    # a pool that would hold most of the graph is not made
+    assert lines.pool(batch, 1e6) is None
