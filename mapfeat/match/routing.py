@@ -11,6 +11,8 @@ whose bounding box lies within the route bound of the window's candidates (no pa
 that length can leave it), and one ``scipy.sparse.csgraph.dijkstra`` call with every
 distinct source candidate edge of the window and ``limit`` gives all the distances of
 the window at once (the reuse across consecutive steps is the distinct-sources step).
+A caller with many windows crops once for all of them (:meth:`LineGraph.pool`) and each
+window within that, so that a large graph is not scanned edge by edge per window.
 """
 
 from __future__ import annotations
