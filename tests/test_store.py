@@ -737,6 +737,33 @@ def test_stale_temp_files_are_removed_on_next_write(tmp_path):
     assert not stale.exists() and fresh.exists()
 
 
+@pytest.mark.parametrize("as_uri", [False, True])
+def test_sweep_restores_the_sidecar_a_dead_writer_did_not_write(tmp_path, as_uri):
+    # a writer killed between renaming the data file into place and writing the sidecar
+    # leaves no sidecar (first write) or the previous write's (a rewrite); the sweep at
+    # the end of a job writes it again from the footer
+    store = Store(tmp_path.as_uri() if as_uri else tmp_path)
+    df = pd.DataFrame({"ts": [T0], "lat": [1.0], "lon": [2.0]})
+    side = tmp_path / "gps" / "drive_id=d" / "_manifest.json"
+    store.write("gps", "d", df, {"fingerprint": "1"})
+    old = side.read_text()
+    store.write("gps", "d", df, {"fingerprint": "2"})
+    good = side.read_text()
+    assert json.loads(good)["fingerprint"] == "2" and good != old
+    for broken in (None, old):
+        if broken is None:
+            side.unlink()
+        else:
+            side.write_text(broken)
+        store.sweep_temp("gps", "d")
+        assert side.read_text() == good
+    mtime = side.stat().st_mtime_ns
+    store.sweep_temp("gps", "d")  # nothing to do: not rewritten
+    assert side.stat().st_mtime_ns == mtime
+    store.sweep_temp("gps", "absent")  # no partition: nothing happens
+    assert not (tmp_path / "gps" / "drive_id=absent").exists()
+
+
 # ------------------------------------------------------------------- store as a URI
 
 

@@ -249,19 +249,49 @@ class Store:
         return partition_dir(self.root, table, drive_id) / DATA_FILE
 
     def sweep_temp(self, table: str, drive_id: str) -> None:
-        """Delete the temp files that dead writers left in one drive's partition.
+        """Clear what dead writers left in one drive's partition.
 
         A worker killed mid-write (out of memory, or a sibling whose death broke the
         process pool) leaves its hidden temp file; readers never see it, and the next
-        write of the partition removes it. Batch jobs call this for every drive when
-        all their workers are gone, so that a finished job leaves none behind, even for a
-        drive that was not written again (current, or failed).
+        write of the partition removes it. A worker killed between renaming the data
+        file into place and writing the sidecar leaves the sidecar missing or describing
+        the previous write; it is written again from the data file's footer (the
+        authoritative copy). Batch jobs call this for every drive when all their workers
+        are gone, so that a finished job leaves neither behind, even for a drive that
+        was not written again (current, or failed).
         """
+        key = self._key(table, drive_id)
         if self.remote is not None:
-            folder = str(PurePosixPath(self._key(table, drive_id)).parent)
-            self._remote._remove_stale_temp(folder)
+            self._remote._remove_stale_temp(str(PurePosixPath(key).parent))
+        else:
+            _remove_stale_temp(partition_dir(self.root, table, drive_id))
+        try:
+            if self.remote is not None:
+                meta = self._remote_schema(key).metadata or {}
+            else:
+                meta = pq.read_schema(self.path(table, drive_id)).metadata or {}
+        except (OSError, pa.ArrowException):
+            return  # no data file (or not readable: readers will say so)
+        raw = meta.get(MANIFEST_KEY)
+        if not raw:
             return
-        _remove_stale_temp(partition_dir(self.root, table, drive_id))
+        text = raw.decode() + "\n"
+        man = str(PurePosixPath(key).with_name(MANIFEST_FILE))
+        try:
+            if self.remote is not None:
+                with self.remote.open_input(man) as fh:
+                    if fh.read().decode() == text:
+                        return
+            else:
+                side = partition_dir(self.root, table, drive_id) / MANIFEST_FILE
+                if side.read_text() == text:
+                    return
+        except (OSError, UnicodeDecodeError):
+            pass  # missing or unreadable: write it
+        if self.remote is not None:
+            self._remote.write_atomic(man, lambda out: out.write(text.encode()))
+        else:
+            _atomic_text(text, partition_dir(self.root, table, drive_id) / MANIFEST_FILE)
 
     def drive_ids(self, table: str) -> list[str]:
         """Drives that have a partition in ``table`` (sorted; strings, never ints).
