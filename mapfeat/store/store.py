@@ -266,32 +266,24 @@ class Store:
         else:
             _remove_stale_temp(partition_dir(self.root, table, drive_id))
         try:
-            if self.remote is not None:
-                meta = self._remote_schema(key).metadata or {}
-            else:
-                meta = pq.read_schema(self.path(table, drive_id)).metadata or {}
+            raw = self._footer_manifest(table, drive_id)
         except (OSError, pa.ArrowException):
             return  # no data file (or not readable: readers will say so)
-        raw = meta.get(MANIFEST_KEY)
         if not raw:
             return
         text = raw.decode() + "\n"
-        man = str(PurePosixPath(key).with_name(MANIFEST_FILE))
         try:
             if self.remote is not None:
+                man = str(PurePosixPath(key).with_name(MANIFEST_FILE))
                 with self.remote.open_input(man) as fh:
-                    if fh.read().decode() == text:
-                        return
+                    side = fh.read().decode()
             else:
-                side = partition_dir(self.root, table, drive_id) / MANIFEST_FILE
-                if side.read_text() == text:
-                    return
+                side = (partition_dir(self.root, table, drive_id) / MANIFEST_FILE).read_text()
+            if side == text:
+                return
         except (OSError, UnicodeDecodeError):
             pass  # missing or unreadable: write it
-        if self.remote is not None:
-            self._remote.write_atomic(man, lambda out: out.write(text.encode()))
-        else:
-            _atomic_text(text, partition_dir(self.root, table, drive_id) / MANIFEST_FILE)
+        self._write_sidecar(table, drive_id, text)
 
     def drive_ids(self, table: str) -> list[str]:
         """Drives that have a partition in ``table`` (sorted; strings, never ints).
@@ -373,18 +365,31 @@ class Store:
 
     def manifest(self, table: str, drive_id: str) -> dict | None:
         """Manifest of one partition (from the Parquet footer), or ``None`` if absent."""
-        path = self.path(table, drive_id)
         try:
-            if self.remote is not None:
-                meta = self._remote_schema(self._key(table, drive_id)).metadata or {}
-            else:
-                meta = pq.read_schema(path).metadata or {}
+            raw = self._footer_manifest(table, drive_id)
         except FileNotFoundError:
             return None
         except (OSError, pa.ArrowException) as exc:
+            path = self.path(table, drive_id)
             raise StoreError(f"{path}: unreadable partition: {exc}") from None
-        raw = meta.get(MANIFEST_KEY)
         return json.loads(raw) if raw else {}
+
+    def _footer_manifest(self, table: str, drive_id: str) -> bytes | None:
+        """The manifest text in the data file's footer (``None``: none there); raises
+        ``FileNotFoundError`` without a data file."""
+        if self.remote is not None:
+            meta = self._remote_schema(self._key(table, drive_id)).metadata or {}
+        else:
+            meta = pq.read_schema(self.path(table, drive_id)).metadata or {}
+        return meta.get(MANIFEST_KEY)
+
+    def _write_sidecar(self, table: str, drive_id: str, text: str) -> None:
+        """Write the partition's ``_manifest.json`` (atomically)."""
+        if self.remote is not None:
+            man = str(PurePosixPath(self._key(table, drive_id)).with_name(MANIFEST_FILE))
+            self._remote.write_atomic(man, lambda out: out.write(text.encode()))
+        else:
+            _atomic_text(text, partition_dir(self.root, table, drive_id) / MANIFEST_FILE)
 
     def _remote_schema(self, key: str) -> pa.Schema:
         assert self.remote is not None
@@ -453,18 +458,13 @@ class Store:
         if self.remote is not None:
             key = self._key(table, drive_id)
             self._remote.write_atomic(key, functools.partial(_write_parquet, tbl))
-            try:
-                man = str(PurePosixPath(key).with_name(MANIFEST_FILE))
-                self._remote.write_atomic(man, lambda out: out.write((text + "\n").encode()))
-            except (OSError, StoreError):
-                pass  # the footer copy is authoritative; the sidecar is a convenience
-            return self.remote.uri_of(key)
-        pdir = partition_dir(self.root, table, drive_id)
-        final = pdir / DATA_FILE
-        self._atomic_parquet(tbl, final)
+            final = self.remote.uri_of(key)
+        else:
+            final = partition_dir(self.root, table, drive_id) / DATA_FILE
+            self._atomic_parquet(tbl, final)
         try:
-            _atomic_text(text + "\n", pdir / MANIFEST_FILE)
-        except OSError:
+            self._write_sidecar(table, drive_id, text + "\n")
+        except (OSError, StoreError):
             pass  # the footer copy is authoritative; the sidecar is a convenience
         return final
 
