@@ -10,7 +10,7 @@ from mapfeat.extract.config import OUTPUT_COLUMNS, ExtractConfig
 from mapfeat.extract.features import features_along_route
 from mapfeat.extract.position import fix_positions, grid_positions, grid_times
 from mapfeat.extract.route import build_route
-from mapfeat.match.stops import stop_before_nodes
+from mapfeat.match.stops import stop_before_nodes, stop_nodes
 
 __all__ = ["extract_drive", "empty_features"]
 
@@ -175,13 +175,7 @@ def extract_drive(
                 sec, s_fix, tgs, cts, can_v, config.can_max_gap_s, config.can_smoothing_s
             )
             if config.stop_snap_m > 0 and cov.any():
-                nodes = R.node_index  # the route's nodes only, not the whole graph's
-                stop_node = (
-                    np.asarray(graph.node_traffic_signals, bool)[nodes]
-                    | np.asarray(graph.node_give_way, bool)[nodes]
-                    | np.asarray(graph.node_stop, bool)[nodes]
-                    | np.asarray(graph.node_crossing, bool)[nodes]
-                )
+                stop_node = stop_nodes(graph, R.node_index)  # the route's nodes only
                 v_grid = np.where(cov, np.interp(tgs, cts, can_v), np.nan)
                 sg = stop_before_nodes(
                     tgs, sg, v_grid, R.node_s[stop_node], config.stop_snap_m, config.stop_gap_m

@@ -7,7 +7,33 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["stop_before_nodes"]
+__all__ = ["stop_before_nodes", "stop_nodes"]
+
+#: The node tags a car waits before.
+STOP_TAGS = ("node_traffic_signals", "node_give_way", "node_stop", "node_crossing")
+
+
+def stop_nodes(graph, nodes: np.ndarray | None = None) -> np.ndarray:
+    """Whether each node is one a car waits before: a signal, a give-way or stop sign,
+    or a crossing.
+
+    Parameters
+    ----------
+    graph
+        The road graph.
+    nodes
+        Node indices to look up (``None``: every node of the graph).
+
+    Returns
+    -------
+    numpy.ndarray
+        bool per node.
+    """
+    sel = slice(None) if nodes is None else nodes
+    out = np.asarray(getattr(graph, STOP_TAGS[0]), dtype=bool)[sel]
+    for name in STOP_TAGS[1:]:
+        out = out | np.asarray(getattr(graph, name), dtype=bool)[sel]
+    return out
 
 
 def stop_before_nodes(

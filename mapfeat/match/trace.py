@@ -16,7 +16,7 @@ from mapfeat.errors import EmptyGraphError, InputError, MatchError
 from mapfeat.match.config import MATCHED_COLUMNS, MatchConfig, MatchResult
 from mapfeat.match.hmm import posteriors, viterbi
 from mapfeat.match.routing import LineGraph
-from mapfeat.match.stops import stop_before_nodes
+from mapfeat.match.stops import stop_before_nodes, stop_nodes
 
 __all__ = ["Matcher", "match_trace"]
 
@@ -80,12 +80,7 @@ class Matcher:
         self.config = config
         self.lines = LineGraph.from_graph(graph, config.uturn_penalty_m)
         self.edge_len = np.asarray(graph.edge_len_xy, dtype=np.float64)
-        # nodes a car waits before (signal, give-way or stop sign, crossing)
-        self.stop_node = np.zeros(graph.n_nodes, dtype=bool)
-        for name in ("node_traffic_signals", "node_give_way", "node_stop", "node_crossing"):
-            flags = getattr(graph, name, None)
-            if flags is not None:
-                self.stop_node |= np.asarray(flags, dtype=bool)
+        self.stop_node = stop_nodes(graph)  # nodes a car waits before
         self.edge_ids = np.asarray(graph.edge_id, dtype=np.int64)
         # the nodes' lon/lat box, for the swapped-columns check of every trace (a pass
         # over every node: 6 ms a trace on a 150,000-edge graph)
