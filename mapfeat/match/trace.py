@@ -8,9 +8,9 @@ import time
 import numpy as np
 import pandas as pd
 
-# scipy.optimize (isotonic_regression, imported in _smooth_along_route) takes ~0.25 s
-# to import: load it with this module, not inside the first trace matched
-import scipy.optimize  # noqa: F401
+# at module level: scipy.optimize takes ~0.25 s to import, which the first trace
+# matched paid when this was imported inside the along-route fit
+from scipy.optimize import isotonic_regression
 
 from mapfeat.errors import EmptyGraphError, InputError, MatchError
 from mapfeat.match.config import MATCHED_COLUMNS, MatchConfig, MatchResult
@@ -670,8 +670,6 @@ class Matcher:
         behind the one before it. A mid-edge U-turn cuts the fit (the route's edge
         sequence there holds a stretch that is not driven): fixes between its two
         steps stay near the step before it."""
-        from scipy.optimize import isotonic_regression
-
         c_edge, c_off, c_dist, first = cands
         f_e, f_o, f_px, f_py, f_d = out
         L = self.edge_len
