@@ -22,7 +22,7 @@ __all__ = ["match_store", "STAGE", "MATCH_CODE"]
 #: Stage name of this job in the store's ``errors`` table.
 STAGE = "match"
 #: Version of the matcher's output semantics, part of every fingerprint.
-MATCH_CODE = "match-v2"  # v2: stop model, along-route placement
+MATCH_CODE = "match-v3"  # v2: stop model, along-route placement; v3: lone jumps at every rate
 
 
 def _make_state(store_root: str, graph_dir: str, config: MatchConfig, digest: dict, force: bool):
