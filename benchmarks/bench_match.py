@@ -124,11 +124,12 @@ def bench_memory(config):
 SIM_SEEDS = (7, 11, 13, 17, 19)
 
 
-def bench_simulated(hz_list=(1.0, 10.0), minutes=8.0, config=None, seeds=SIM_SEEDS):
+def bench_simulated(hz_list=(1.0, 10.0), minutes=8.0, config=None, seeds=SIM_SEEDS, can=False):
+    """Score the matcher on simulated drives; ``can``: give it each drive's CAN log."""
     import tempfile
 
     from mapfeat.graph import build_graph
-    from mapfeat.io import read_gps
+    from mapfeat.io import read_can, read_gps
     from mapfeat.match.simeval import (
         NODE_TOL_M,
         projection_floor,
@@ -150,7 +151,8 @@ def bench_simulated(hz_list=(1.0, 10.0), minutes=8.0, config=None, seeds=SIM_SEE
                 seed_scores = []
                 for d in sorted(os.listdir(Path(tmp) / "drives")):
                     df, _ = read_gps(Path(tmp) / "drives" / d / "gps.csv")
-                    res = m.match(df)
+                    c = read_can(Path(tmp) / "drives" / d / "can.csv")[0] if can else None
+                    res = m.match(df, c)
                     sc_d = score_simulated_drive(g, res, tmp, d)
                     sc_d["floor"] = projection_floor(g, tmp, d)
                     seed_scores.append(sc_d)
@@ -185,7 +187,7 @@ def bench_simulated(hz_list=(1.0, 10.0), minutes=8.0, config=None, seeds=SIM_SEE
             "reliability": reliability(mk["prob"], mk["correct"]).to_dict("records"),
         }
         print(
-            f"  simulated {hz:g} Hz: on true edge {out[f'{hz:g}Hz']['on_true_edge']:.4f}"
+            f"  simulated {hz:g} Hz{' with CAN' if can else ''}: on true edge {out[f'{hz:g}Hz']['on_true_edge']:.4f}"
             f" (within {NODE_TOL_M:g} m {out[f'{hz:g}Hz']['on_true_edge_tol']:.4f})",
             flush=True,
         )
@@ -301,6 +303,8 @@ def main(argv=None) -> int:
         print("simulated drives", flush=True)
         try:
             results["simulated"] = bench_simulated()
+            with_can = bench_simulated(can=True)
+            results["simulated"].update({f"{k} (with CAN)": v for k, v in with_can.items()})
             old = bench_simulated(
                 config=MatchConfig(smooth_along_route=False, stop_radius_factor=0.0)
             )
@@ -335,14 +339,19 @@ def _plot_reliability(sim: dict, path: Path) -> None:
 
     fig, ax = plt.subplots(figsize=(5, 4.5), dpi=100)
     ax.plot([0, 1], [0, 1], color="0.6", lw=1, ls="--", label="calibrated")
-    for key, colour in (("1Hz", "tab:blue"), ("10Hz", "tab:orange")):
+    for key, colour, ls in (
+        ("1Hz", "tab:blue", "-"),
+        ("10Hz", "tab:orange", "-"),
+        ("1Hz (with CAN)", "tab:blue", ":"),
+        ("10Hz (with CAN)", "tab:orange", ":"),
+    ):
         rows = [r for r in sim.get(key, {}).get("reliability", []) if r["n"] > 0]
         if not rows:
             continue
         x = [r["mean_prob"] for r in rows]
         y = [r["frac_correct"] for r in rows]
         n = np.array([r["n"] for r in rows], dtype=float)
-        ax.plot(x, y, color=colour, lw=1)
+        ax.plot(x, y, color=colour, lw=1, ls=ls)
         ax.scatter(x, y, s=20 + 180 * np.sqrt(n / n.max()), color=colour, alpha=0.7, label=key)
     ax.axvline(0.9, color="0.8", lw=1)
     ax.set_xlim(0, 1.02)
@@ -441,7 +450,10 @@ def _markdown(res, periods) -> str:
                 )
             lines.append("")
         if "1Hz" in res["simulated"]:
-            lines += ["Reliability curve (default, 1 Hz and 10 Hz): `match_reliability.png`.", ""]
+            lines += [
+                "Reliability curve (default, 1 Hz and 10 Hz, GPS only and with CAN): `match_reliability.png`.",
+                "",
+            ]
     if "leuven" in res:
         lv = res["leuven"]
         lines += [

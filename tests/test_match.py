@@ -851,3 +851,162 @@ def test_crop_within_a_pool_is_the_plain_crop():
         np.testing.assert_array_equal(lines.crop(window, margin, pool), lines.crop(window, margin))
     # a pool that would hold most of the graph is not made
     assert lines.pool(batch, 1e6) is None
+
+
+# ------------------------------------------------------------------ dead reckoning
+def _can(t, speed_kmh, steering_deg=None):
+    ts = pd.to_datetime(np.round(np.asarray(t) * 1e6).astype(np.int64), unit="us", utc=True)
+    df = pd.DataFrame({"ts": ts, "speed_kmh": np.broadcast_to(speed_kmh, len(t)) + 0.0})
+    if steering_deg is not None:
+        df["steering_deg"] = np.broadcast_to(steering_deg, len(t)) + 0.0
+    return df
+
+
+def test_dead_reckoning_integrates_speed_and_steering():
+    from mapfeat.match.odometry import dead_reckoning
+
+    # 36 km/h with the steering wheel at 90 degrees: road wheels at pi/2 / 15 rad, so the
+    # bicycle model turns at 10 * tan(pi / 30) / 2.7 rad/s
+    t = np.arange(0, 10.001, 0.1)
+    fix_t = np.arange(0.5, 10, 1.0)
+    dr = dead_reckoning(fix_t, t, np.full(len(t), 36.0), np.full(len(t), 90.0))
+    assert np.allclose(dr.odo - dr.odo[0], 10.0 * (fix_t - fix_t[0]))
+    rate = 10.0 * math.tan(math.pi / 30) / 2.7
+    assert np.allclose(dr.yaw - dr.yaw[0], rate * (fix_t - fix_t[0]))
+    assert (np.diff(dr.odo_gap) == 0).all() and (np.diff(dr.yaw_gap) == 0).all()
+    # a silent bus from 3.9 s to 6 s: the steps between fixes that touch it are unknown
+    keep = (t < 4.0) | (t >= 6.0)
+    dr = dead_reckoning(fix_t, t[keep], np.full(keep.sum(), 36.0))
+    unknown = np.diff(dr.odo_gap) != 0
+    assert unknown.tolist() == [
+        bool(b > 3.9 and a < 6.0) for a, b in zip(fix_t[:-1], fix_t[1:], strict=True)
+    ]
+    ok = ~unknown
+    assert np.allclose(np.diff(dr.odo)[ok], 10.0)
+    assert dr.yaw is None
+    # fixes outside the bus's span: nothing known around them
+    dr = dead_reckoning(np.array([-1.0, 0.5, 1.5, 11.0, 12.0]), t, np.full(len(t), 36.0))
+    assert (np.diff(dr.odo_gap) != 0).tolist() == [True, False, True, True]
+    # the GPS's own speed without a bus: the trapezoid rule on the fixes
+    dr = dead_reckoning(np.array([0.0, 1.0, 3.0]), gps_speed_kmh=np.array([0.0, 36.0, 36.0]))
+    assert np.allclose(dr.odo, [0.0, 5.0, 25.0])
+    assert dead_reckoning(fix_t) is None
+
+
+def _l_drive(seed, bias=(3.0, 0.0)):
+    """An L of two one-way streets (east 300 m, then north 300 m) driven at 10 m/s from
+    x = 20, 1 Hz fixes with a constant GPS bias and 0.7 m white noise; the CAN log at
+    10 Hz. Returns the graph, the trace, the CAN log and the true along-route s."""
+    g = make_graph([(0, 0, 1, [(0, 0), (300, 0)], True), (1, 1, 2, [(300, 0), (300, 300)], True)])
+    rng = np.random.default_rng(seed)
+    t = np.arange(0, 56.0)
+    s = 20.0 + 10.0 * t
+    x = np.minimum(s, 300.0) + bias[0] + rng.normal(0, 0.7, len(t))
+    y = np.maximum(s - 300.0, 0.0) + bias[1] + rng.normal(0, 0.7, len(t))
+    can_t = np.arange(-1.0, 57.0, 0.1)
+    return g, make_trace(x, y, t=t), _can(can_t, 36.0), s
+
+
+def _along(g, matched):
+    e = matched["edge_id"].to_numpy(dtype=np.int64)
+    return np.where(e == edge_of(g, 0, 1), 0.0, 300.0) + matched["offset_m"].to_numpy()
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_the_odometer_sees_the_bias_along_the_road_after_a_turn(seed):
+    # the 3 m bias is along the road on the east leg: the fixes alone cannot tell it
+    # from the car being 3 m ahead. After the turn it lies across the road, where the
+    # fixes see it, and the odometer carries that back along the route
+    g, tr, can, s_true = _l_drive(seed)
+    east = s_true < 290
+    bare = match_trace(g, tr, MatchConfig(odometry=False))
+    err_bare = np.abs(_along(g, bare.matched) - s_true)[east].mean()
+    res = match_trace(g, tr, can=can)
+    err = np.abs(_along(g, res.matched) - s_true)[east].mean()
+    assert err_bare > 2.0
+    assert err < 0.4 * err_bare, (err_bare, err)
+    assert res.route["edge_id"].tolist() == bare.route["edge_id"].tolist()
+    # the GPS's own speed is an odometer too
+    spd = match_trace(g, tr.assign(speed_kmh=36.0))
+    assert np.abs(_along(g, spd.matched) - s_true)[east].mean() < 1.5
+    # CAN that does not overlap the trace says nothing: the fixes alone decide
+    far = can.assign(ts=can["ts"] + pd.Timedelta(hours=1))
+    pd.testing.assert_frame_equal(match_trace(g, tr, can=far).matched, bare.matched)
+    with pytest.raises(InputError, match="speed_kmh"):
+        match_trace(g, tr, can=can.drop(columns="speed_kmh"))
+
+
+def test_odometry_can_be_switched_off_and_is_a_bool():
+    g, tr, can, _ = _l_drive(0)
+    off = match_trace(g, tr, MatchConfig(odometry=False), can=can)
+    pd.testing.assert_frame_equal(
+        off.matched, match_trace(g, tr, MatchConfig(odometry=False)).matched
+    )
+    with pytest.raises(ConfigError, match="odometry"):
+        MatchConfig(odometry=1)
+
+
+@pytest.mark.slow
+def test_simulated_drive_with_can_is_placed_on_the_true_edge(tmp_path):
+    # the simulator's CAN (wheel speed and steering, 10 Hz): dead reckoning takes the
+    # 4-minute drive of seed 3 from 0.96 to 0.99 on the true edge (five 8-minute seeds:
+    # 0.973 -> 0.991, docs/match.md)
+    from mapfeat.graph import build_graph
+    from mapfeat.io import read_can, read_gps
+    from mapfeat.match.simeval import score_simulated_drive
+    from mapfeat.simulate import SimConfig, simulate
+
+    simulate(tmp_path, SimConfig(minutes=4, drives=1, frames=False, seed=3))
+    graph = build_graph(tmp_path / "town.osm")
+    (drive,) = sorted(p.name for p in (tmp_path / "drives").iterdir())
+    df, _ = read_gps(tmp_path / "drives" / drive / "gps.csv")
+    can, _ = read_can(tmp_path / "drives" / drive / "can.csv")
+    m = Matcher(graph)
+    known = {}
+    for name, c in (("gps", None), ("can", can)):
+        sc = score_simulated_drive(graph, m.match(df, c), tmp_path, drive)
+        known[name] = sc[sc["true_edge"] >= 0]
+    assert known["can"]["correct"].mean() >= 0.985
+    assert known["can"]["correct"].mean() >= known["gps"]["correct"].mean() + 0.02
+    assert known["can"]["s_err_m"].abs().mean() < 0.6 * known["gps"]["s_err_m"].abs().mean()
+    sure = known["can"][known["can"]["matched"] & (known["can"]["prob"] >= 0.9)]
+    assert sure["correct"].mean() >= 0.9
+
+
+def test_match_store_reads_the_drives_can(tmp_path):
+    from mapfeat.match import match_store
+    from mapfeat.store import Store
+
+    g, tr, can, s_true = _l_drive(1)
+    can["steering_deg"] = 0.0  # the can table's schema needs it; straight legs
+    gdir = g.save(tmp_path / "graph")
+    store = Store(tmp_path / "store")
+    store.write("gps", "d1", tr, {"fingerprint": "gps-1"})
+    store.write("can", "d1", can, {"fingerprint": "can-1"})
+    (row,) = match_store(store.root, gdir, workers=1)
+    assert row["status"] == "ok"
+    got = store.read("matched", "d1").drop(columns="drive_id")
+    want = Matcher(g).match(tr, can).matched
+    np.testing.assert_allclose(got["offset_m"], want["offset_m"])
+    assert np.abs(_along(g, got) - s_true)[s_true < 290].mean() < 1.5
+    assert match_store(store.root, gdir, workers=1)[0]["status"] == "skipped"
+    store.write("can", "d1", can.assign(speed_kmh=35.0), {"fingerprint": "can-2"})
+    assert match_store(store.root, gdir, workers=1)[0]["status"] == "ok"  # new CAN
+
+
+def test_cli_single_trace_with_can(tmp_path, capsys):
+    from mapfeat.cli import main
+
+    g, tr, can, s_true = _l_drive(2)
+    gdir = g.save(tmp_path / "graph")
+    csv, can_csv = tmp_path / "trace.csv", tmp_path / "can.csv"
+    tr.assign(ts=tr["ts"].astype("int64") / 1e6).to_csv(csv, index=False)
+    can.assign(ts=can["ts"].astype("int64") / 1e6, steering_deg=0.0).to_csv(can_csv, index=False)
+    out = tmp_path / "out"
+    args = ["match", "--graph", str(gdir), "--gps", str(csv), "--out", str(out)]
+    assert main(args + ["--can", str(can_csv)]) == 0
+    m = pd.read_parquet(out / "matched.parquet")
+    assert np.abs(_along(g, m) - s_true)[s_true < 290].mean() < 1.5
+    rc = main(["match", "--graph", str(gdir), "--store", str(tmp_path / "s"), "--can", "x.csv"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2 and "--can" in err[-1]

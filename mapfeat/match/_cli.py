@@ -38,6 +38,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--out", metavar="OUTDIR", help="with --gps: folder for matched.parquet and route.parquet"
     )
+    parser.add_argument(
+        "--can",
+        metavar="FILE",
+        help="with --gps: the drive's CAN log (.csv or .parquet: ts, steering_deg, speed_kmh) "
+        "for dead reckoning between the fixes",
+    )
+    parser.add_argument(
+        "--no-odometry",
+        action="store_true",
+        help="ignore the CAN log and the GPS speed (the fixes alone place the car)",
+    )
     add_batch_arguments(parser, redo="re-match drives that are current")
     parser.add_argument(
         "--sigma-z", type=float, metavar="M", help="GPS noise sigma in m (default: estimated)"
@@ -55,6 +66,8 @@ def _config(args: argparse.Namespace):
         kw["sigma_z"] = args.sigma_z
     if args.search_radius is not None:
         kw["search_radius_m"] = args.search_radius
+    if getattr(args, "no_odometry", False):
+        kw["odometry"] = False
     return MatchConfig(**kw)
 
 
@@ -132,8 +145,13 @@ def run(args: argparse.Namespace) -> int:
         from mapfeat.match.trace import Matcher
 
         df, counts = read_gps(args.gps)
+        can = None
+        if args.can is not None:
+            from mapfeat.io import read_can
+
+            can, _ = read_can(args.can)
         graph = RoadGraph.load(args.graph)
-        res = Matcher(graph, config).match(df)
+        res = Matcher(graph, config).match(df, can)
         write_single(res, args.out, Path(args.gps).stem)
         st = res.stats
         print(
@@ -142,8 +160,11 @@ def run(args: argparse.Namespace) -> int:
             file=sys.stderr,
         )
         return 0
-    if args.out:
-        raise InputError("--out goes with --gps; with --store the results go into the store")
+    if args.out or args.can:
+        raise InputError(
+            "--out and --can go with --gps; with --store the results go into the store, "
+            "and each drive's can partition is read from it"
+        )
     from mapfeat.match.store_job import match_store
 
     drives = batch_drives(args)

@@ -153,6 +153,18 @@ class MatchConfig:
     smooth_window_m: float = 15.0
     stop_snap_m: float = 5.0
     stop_gap_m: float = 1.0
+    odometry: bool = True
+    odometry_rel: float = 0.02
+    odometry_abs_m: float = 0.2
+    odometry_turn_m: float = 1.0
+    corner_sigma_m: float = 5.0
+    yaw_sigma_rad: float = 0.1
+    yaw_drift_rad_per_s: float = 0.005
+    steering_ratio: float = 15.0
+    wheelbase_m: float = 2.7
+    gps_white_sigma_m: float = 2.5
+    gps_bias_sigma_m: float = 2.0
+    gps_bias_tau_s: float = 60.0
     window: int = 48
 
     def __post_init__(self) -> None:
@@ -162,7 +174,7 @@ class MatchConfig:
                 if f.name in ("sigma_z", "beta"):
                     continue
                 raise ConfigError(f"MatchConfig.{f.name} must not be None")
-            if f.name in ("outlier_skip", "thin_centroid", "smooth_along_route"):
+            if f.name in ("outlier_skip", "thin_centroid", "smooth_along_route", "odometry"):
                 if not isinstance(v, bool):
                     raise ConfigError(f"MatchConfig.{f.name} must be a bool, got {v!r}")
                 continue

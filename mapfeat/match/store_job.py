@@ -22,7 +22,9 @@ __all__ = ["match_store", "STAGE", "MATCH_CODE"]
 #: Stage name of this job in the store's ``errors`` table.
 STAGE = "match"
 #: Version of the matcher's output semantics, part of every fingerprint.
-MATCH_CODE = "match-v3"  # v2: stop model, along-route placement; v3: lone jumps at every rate
+MATCH_CODE = "match-v4"
+# v2: stop model, along-route placement; v3: lone jumps at every rate; v4: dead reckoning
+# from the drive's CAN
 
 
 def _make_state(store_root: str, graph_dir: str, config: MatchConfig, digest: dict, force: bool):
@@ -44,6 +46,16 @@ def _gps_fp(store, drive_id: str) -> str:
     man = store.manifest("gps", drive_id)
     if man is None:
         raise InputError(f"drive {drive_id}: no gps partition in {store.root}")
+    return man.get("fingerprint") or f"rows={man.get('rows')},written={man.get('written_at')}"
+
+
+def _can_fp(store, drive_id: str, config: MatchConfig) -> str | None:
+    """The ``can`` partition's fingerprint when the matcher reads it, else ``None``."""
+    if not config.odometry:
+        return None
+    man = store.manifest("can", drive_id)
+    if man is None:
+        return None
     return man.get("fingerprint") or f"rows={man.get('rows')},written={man.get('written_at')}"
 
 
@@ -69,6 +81,7 @@ def drive_fingerprint(store, drive_id: str, digest: dict, config: MatchConfig) -
     return store.fingerprint(
         {
             "gps": _gps_fp(store, drive_id),
+            "can": _can_fp(store, drive_id, config),
             "graph": digest,
             "config": config.to_dict(),
             "code": MATCH_CODE,
@@ -88,12 +101,15 @@ def _match_task(state: dict, drive_id: str) -> dict:
         ):
             return {"drive_id": drive_id, "status": "skipped"}
         gps = store.read("gps", drive_id)
-        res = state["matcher"].match(gps)
+        can_fp = _can_fp(store, drive_id, config)
+        # the CAN speed and steering: dead reckoning between the fixes (docs/match.md)
+        can = store.read("can", drive_id) if can_fp is not None else None
+        res = state["matcher"].match(gps, can)
         if len(gps) and res.matched["edge_id"].isna().all():
             raise MatchError(f"no fix within {config.search_radius_m:g} m of a road")
         manifest = {
             "fingerprint": fp,
-            "inputs": {"gps": _gps_fp(store, drive_id)},
+            "inputs": {"gps": _gps_fp(store, drive_id), "can": can_fp},
             "graph": state["digest"],
             "params": config.to_dict(),
             "stats": {k: v for k, v in res.stats.items() if not k.endswith("_s")},

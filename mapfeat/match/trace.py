@@ -15,6 +15,7 @@ from scipy.optimize import isotonic_regression
 from mapfeat.errors import EmptyGraphError, InputError, MatchError
 from mapfeat.match.config import MATCHED_COLUMNS, MatchConfig, MatchResult
 from mapfeat.match.hmm import posteriors, viterbi
+from mapfeat.match.odometry import can_times, dead_reckoning, fit_along_route, route_grid
 from mapfeat.match.routing import LineGraph
 from mapfeat.match.stops import stop_before_nodes, stop_nodes
 
@@ -25,7 +26,9 @@ _BLOCK = 2048  # HMM steps per block of transition computation (bounds memory)
 _LN2 = math.log(2.0)
 
 
-def match_trace(graph, trace: pd.DataFrame, config: MatchConfig | None = None) -> MatchResult:
+def match_trace(
+    graph, trace: pd.DataFrame, config: MatchConfig | None = None, can: pd.DataFrame | None = None
+) -> MatchResult:
     """Map-match one GPS trace (Newson & Krumm HMM with Viterbi and posteriors).
 
     Parameters
@@ -34,12 +37,18 @@ def match_trace(graph, trace: pd.DataFrame, config: MatchConfig | None = None) -
         A ``mapfeat.graph.RoadGraph``.
     trace
         Fixes with ``ts`` (datetime64, UTC), ``lat``, ``lon`` (WGS84 degrees) and
-        optionally ``accuracy_m``. Order and duplicates are allowed: fixes are matched
+        optionally ``accuracy_m`` and ``speed_kmh`` (the GPS's own speed: an odometer
+        when there is no ``can``). Order and duplicates are allowed: fixes are matched
         in time order (stable) and reported in input order. A fix with NaN/NaT or out of
         range coordinates, or with no road within its search radius, is reported with a
         NULL ``edge_id``.
     config
         Matcher parameters (default ``MatchConfig()``).
+    can
+        The drive's CAN log (``ts``, ``speed_kmh``, optionally ``steering_deg``; SPEC
+        §3). Dead reckoning from it places the fixes along the matched route
+        (``MatchConfig.odometry``; :mod:`mapfeat.match.odometry`); the route itself is
+        the HMM's either way.
 
     Returns
     -------
@@ -51,9 +60,10 @@ def match_trace(graph, trace: pd.DataFrame, config: MatchConfig | None = None) -
     EmptyGraphError
         If the graph has no edge.
     InputError
-        If ``trace`` lacks the ``ts``, ``lat`` or ``lon`` column.
+        If ``trace`` lacks the ``ts``, ``lat`` or ``lon`` column, or ``can`` its ``ts`` or
+        ``speed_kmh``.
     """
-    return Matcher(graph, config).match(trace)
+    return Matcher(graph, config).match(trace, can)
 
 
 class Matcher:
@@ -91,13 +101,15 @@ class Matcher:
         graph.nearest_edges(gxy[:, 0], gxy[:, 1], config.search_radius_m, k=1)
 
     # ------------------------------------------------------------------ main entry
-    def match(self, trace: pd.DataFrame) -> MatchResult:
+    def match(self, trace: pd.DataFrame, can: pd.DataFrame | None = None) -> MatchResult:
         """Match one trace; see :func:`match_trace`.
 
         Parameters
         ----------
         trace
             The fixes.
+        can
+            The drive's CAN log, or ``None``.
 
         Returns
         -------
@@ -107,7 +119,7 @@ class Matcher:
         cfg = self.config
         timing = {"candidates_s": 0.0, "routing_s": 0.0, "viterbi_s": 0.0, "output_s": 0.0}
         t0 = time.perf_counter()
-        ts_us, lat, lon, acc = _columns(trace)
+        ts_us, lat, lon, acc, spd = _columns(trace)
         n = len(ts_us)
         valid = (
             (ts_us != np.iinfo(np.int64).min)
@@ -122,6 +134,25 @@ class Matcher:
         _check_not_swapped(self._lonlat_box, lat[vidx], lon[vidx])
         # per valid (time-sorted) fix
         t_s = (ts_us[vidx] - (ts_us[vidx[0]] if m else 0)) / 1e6
+        dr = None
+        if cfg.odometry and m > 1:
+            t_origin = int(ts_us[vidx[0]])
+            if can is not None and len(can):
+                lack = [c for c in ("ts", "speed_kmh") if c not in can.columns]
+                if lack:
+                    raise InputError(f"can lacks column(s) {', '.join(lack)} (needs ts, speed_kmh)")
+                dr = dead_reckoning(
+                    t_s,
+                    can_times(can, t_origin),
+                    pd.to_numeric(can["speed_kmh"], errors="coerce").to_numpy(np.float64),
+                    pd.to_numeric(can["steering_deg"], errors="coerce").to_numpy(np.float64)
+                    if "steering_deg" in can.columns
+                    else None,
+                    steering_ratio=cfg.steering_ratio,
+                    wheelbase_m=cfg.wheelbase_m,
+                )
+            elif spd is not None:
+                dr = dead_reckoning(t_s, gps_speed_kmh=spd[vidx])
         x, y = self.graph.to_xy(lon[vidx], lat[vidx])
         x = np.asarray(x, dtype=np.float64)
         y = np.asarray(y, dtype=np.float64)
@@ -413,6 +444,7 @@ class Matcher:
                 (c_edge, c_off, c_dist, first),
                 sigma,
                 (f_e, f_o, f_px, f_py, f_d),
+                dr,
             )
         else:
             if len(thinned):
@@ -657,6 +689,7 @@ class Matcher:
         cands,
         sigma,
         out,
+        dr=None,
     ) -> None:
         """Place ``fixes`` (time order, kept and thinned) on the matched route by a
         monotone fit (in place into ``out`` = ``(f_e, f_o, f_px, f_py, f_d)``).
@@ -734,6 +767,8 @@ class Matcher:
         # along-route position of every stop node the route passes (an edge's end)
         stop_s = cum[1:][self.stop_node[self.graph.edge_v[allr]]] if snap > 0 else cum[:0]
         q = self.config.smooth_accel_psd
+        cfg = self.config
+        grids: dict = {}
         for i0, i1 in zip(cuts[:-1].tolist(), cuts[1:].tolist(), strict=True):
             if i1 - i0 > 1:
                 y_ = obs[i0:i1]
@@ -741,6 +776,20 @@ class Matcher:
                 if q > 0 and i1 - i0 > 3 and (np.diff(ti) > 0).all():
                     y_ = _whittaker(ti, y_, wgt[i0:i1] / (sigma * sigma), q)
                 fit[i0:i1] = isotonic_regression(y_, weights=wgt[i0:i1]).x
+                if dr is not None and i1 - i0 > 3 and (np.diff(ti) > 0).all():
+                    sgi = int(sg[i0])
+                    if sgi not in grids:
+                        e0, e1 = int(r0[i0]), int(r1[i0]) + 1
+                        grids[sgi] = route_grid(
+                            self.graph, allr[e0:e1], cum[e0 : e1 + 1], cfg.corner_sigma_m
+                        )
+                    fi = fixes[i0:i1]
+                    fit[i0:i1] = isotonic_regression(
+                        fit_along_route(
+                            fit[i0:i1], ti, x[fi], y[fi], wgt[i0:i1], dr, fi, grids[sgi], cfg
+                        ),
+                        weights=wgt[i0:i1],
+                    ).x
                 # the ends stay where the HMM put them at most (so the route's first
                 # and last edges hold a fix; lowering the first / raising the last
                 # keeps the fit monotone)
@@ -916,12 +965,16 @@ def _columns(trace: pd.DataFrame):
     ts_us = ts.dt.tz_localize(None).to_numpy(dtype="datetime64[us]").view(np.int64).copy()
     lat = pd.to_numeric(trace["lat"], errors="coerce").to_numpy(dtype=np.float64, na_value=np.nan)
     lon = pd.to_numeric(trace["lon"], errors="coerce").to_numpy(dtype=np.float64, na_value=np.nan)
-    acc = None
+    acc = spd = None
     if "accuracy_m" in trace.columns:
         acc = pd.to_numeric(trace["accuracy_m"], errors="coerce").to_numpy(
             dtype=np.float64, na_value=np.nan
         )
-    return ts_us, lat, lon, acc
+    if "speed_kmh" in trace.columns:
+        spd = pd.to_numeric(trace["speed_kmh"], errors="coerce").to_numpy(
+            dtype=np.float64, na_value=np.nan
+        )
+    return ts_us, lat, lon, acc, spd
 
 
 def _ts_column(trace: pd.DataFrame, n: int) -> pd.Series:

@@ -1,0 +1,385 @@
+"""Dead reckoning from the CAN bus, and the along-route fit that uses it.
+
+A drive log has the car's wheel speed and steering-wheel angle (SPEC §3, ``can``). The
+speed integrates to the distance driven (an odometer) and, with a kinematic bicycle
+model, the steering to the heading turned. Neither says where the car is, but between
+two fixes both are far more precise than the GPS: the GPS bias (metres, correlated over
+a minute) is what puts a fix on the wrong side of a node. The fit here
+(:func:`fit_along_route`) places the fixes of one stretch of the matched route at once,
+with the GPS bias as a 2-D first-order Gauss-Markov process: across the road the bias is
+seen directly, a turn turns it into the bias along the road, and the heading turned
+(from the steering) pins the time of every turn. See ``docs/match.md`` (step 10).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import pandas as pd
+from scipy import sparse
+from scipy.linalg import solveh_banded
+from scipy.ndimage import gaussian_filter1d
+
+__all__ = ["DeadReckoning", "dead_reckoning", "RouteGrid", "route_grid", "fit_along_route"]
+
+
+@dataclass(frozen=True)
+class DeadReckoning:
+    """Odometer and heading at each fix, from the CAN bus or the GPS's own speed.
+
+    Attributes
+    ----------
+    odo
+        Distance driven (m) at each fix since the first, float64[m].
+    odo_gap
+        Count of unknown stretches before each fix: where it changes between two fixes,
+        the odometer says nothing about the distance between them, int64[m].
+    yaw
+        Heading turned (rad, left positive) at each fix, with the nominal steering
+        ratio and wheelbase, float64[m]; ``None`` without steering.
+    yaw_gap
+        As ``odo_gap``, for ``yaw``.
+    """
+
+    odo: np.ndarray
+    odo_gap: np.ndarray
+    yaw: np.ndarray | None
+    yaw_gap: np.ndarray | None
+
+
+def _cumulative(t: np.ndarray, rate: np.ndarray, max_dt: float) -> tuple[np.ndarray, np.ndarray]:
+    """Trapezoid integral of ``rate`` over ``t`` and the count of unknown steps (a NaN
+    rate or a step longer than ``max_dt``) up to each sample."""
+    dt = np.diff(t)
+    inc = 0.5 * (rate[1:] + rate[:-1]) * dt
+    bad = ~np.isfinite(inc) | (dt > max_dt)
+    val = np.zeros(len(t))
+    gap = np.zeros(len(t), dtype=np.int64)
+    np.cumsum(np.where(bad, 0.0, inc), out=val[1:])
+    np.cumsum(bad, out=gap[1:])
+    return val, gap
+
+
+def dead_reckoning(
+    t_fix: np.ndarray,
+    can_t: np.ndarray | None = None,
+    can_speed_kmh: np.ndarray | None = None,
+    can_steering_deg: np.ndarray | None = None,
+    gps_speed_kmh: np.ndarray | None = None,
+    *,
+    steering_ratio: float = 15.0,
+    wheelbase_m: float = 2.7,
+    max_dt_s: float = 1.0,
+) -> DeadReckoning | None:
+    """Integrate the CAN speed (and steering) and read them at the fix times.
+
+    Parameters
+    ----------
+    t_fix
+        Fix times (s, increasing; the matcher's time axis).
+    can_t, can_speed_kmh, can_steering_deg
+        CAN samples on the same time axis (s, any order). The integrals run at the CAN
+        rate, so a turn's heading is not cut to the GPS rate.
+    gps_speed_kmh
+        The GPS's own speed at each fix: the odometer when there is no CAN.
+    steering_ratio, wheelbase_m
+        Nominal vehicle: the fit estimates the true scale of the heading per stretch.
+    max_dt_s
+        A longer step between two samples is unknown (the CAN bus was silent).
+
+    Returns
+    -------
+    DeadReckoning or None
+        ``None`` when there is neither CAN nor a GPS speed.
+    """
+    t_fix = np.asarray(t_fix, dtype=np.float64)
+    if can_t is not None and can_speed_kmh is not None and len(can_t) > 1:
+        o = np.argsort(can_t, kind="stable")
+        t = np.asarray(can_t, dtype=np.float64)[o]
+        v = np.asarray(can_speed_kmh, dtype=np.float64)[o] / 3.6
+        v = np.where(v >= 0, v, np.nan)
+        odo, gap = _cumulative(t, v, max_dt_s)
+        yaw = yaw_gap = None
+        if can_steering_deg is not None:
+            d = np.radians(np.asarray(can_steering_deg, dtype=np.float64)[o]) / steering_ratio
+            yaw, ygap = _cumulative(t, v * np.tan(d) / wheelbase_m, max_dt_s)
+            yaw_gap = _at(t, ygap, t_fix)
+            yaw = np.interp(t_fix, t, yaw)
+        return DeadReckoning(np.interp(t_fix, t, odo), _at(t, gap, t_fix), yaw, yaw_gap)
+    if gps_speed_kmh is not None and np.isfinite(gps_speed_kmh).any():
+        v = np.asarray(gps_speed_kmh, dtype=np.float64) / 3.6
+        odo, gap = _cumulative(t_fix, np.where(v >= 0, v, np.nan), np.inf)
+        return DeadReckoning(odo, gap, None, None)
+    return None
+
+
+def _at(t: np.ndarray, gap: np.ndarray, t_fix: np.ndarray) -> np.ndarray:
+    """The gap count at each fix time, doubled; a fix outside the samples' span, or
+    inside an unknown step, gets an odd count of its own, so that both steps beside it
+    are unknown."""
+    k = np.searchsorted(t, t_fix, side="right") - 1
+    kc = np.clip(k, 0, len(t) - 1)
+    g = gap[kc] * 2
+    inside_bad = (k >= 0) & (k < len(t) - 1) & (gap[np.minimum(kc + 1, len(t) - 1)] != gap[kc])
+    out = (k < 0) | (t_fix > t[-1]) | (inside_bad & (t_fix > t[kc]))
+    g[out] = 2 * (gap[-1] + 1 + np.arange(int(out.sum()))) + 1
+    return g
+
+
+def can_times(can: pd.DataFrame, origin_us: int) -> np.ndarray:
+    """CAN ``ts`` as seconds since ``origin_us`` (epoch µs), NaN where unreadable."""
+    from mapfeat.match.trace import _to_datetime
+
+    us = _to_datetime(can["ts"]).dt.tz_localize(None).to_numpy(dtype="datetime64[us]")
+    us = us.view(np.int64)
+    ok = us != np.iinfo(np.int64).min
+    return np.where(ok, (us - origin_us) / 1e6, np.nan)
+
+
+@dataclass(frozen=True)
+class RouteGrid:
+    """One stretch of the matched route, sampled every metre, as the car drives it.
+
+    Attributes
+    ----------
+    s
+        Along-route distance of each sample (m).
+    x, y
+        The centre line with its corners rounded (m, graph projection).
+    rx, ry
+        The unit normal to the right of travel on two-way roads (0 on one-way roads),
+        rounded alike: the lane offset's direction.
+    heading
+        Heading of the rounded path, unwrapped (rad).
+    reversal
+        Count of reversals (a U-turn at a node) up to each sample.
+    """
+
+    s: np.ndarray
+    x: np.ndarray
+    y: np.ndarray
+    rx: np.ndarray
+    ry: np.ndarray
+    heading: np.ndarray
+    reversal: np.ndarray
+
+    def at(self, s: np.ndarray):
+        """Path point, lane direction and heading at each ``s``."""
+        g = self.s
+        return (
+            np.interp(s, g, self.x),
+            np.interp(s, g, self.y),
+            np.interp(s, g, self.rx),
+            np.interp(s, g, self.ry),
+            np.interp(s, g, self.heading),
+            np.interp(s, g, np.gradient(self.heading, g)),
+        )
+
+
+def route_grid(graph, edges: np.ndarray, cum: np.ndarray, corner_sigma_m: float) -> RouteGrid:
+    """Sample the route ``edges`` (driven in order; ``cum`` their cumulative lengths,
+    ``len(edges) + 1``) every metre and round its corners with a Gaussian of
+    ``corner_sigma_m`` along the route: cars do not drive the polyline's corners."""
+    L = np.diff(cum)
+    lo, hi = float(cum[0]), float(cum[-1])
+    s = np.linspace(lo, hi, max(int(np.ceil(hi - lo)) + 1, 2))
+    k = np.clip(np.searchsorted(cum, s, side="right") - 1, 0, len(edges) - 1)
+    e = edges[k]
+    px, py, h = graph.interpolate(e, np.clip(s - cum[k], 0.0, L[k]))
+    lane = (np.asarray(graph.edge_reverse)[e] >= 0).astype(np.float64)
+    rx, ry = np.sin(h) * lane, -np.cos(h) * lane
+    step = s[1] - s[0]
+    if corner_sigma_m > 0 and step > 0:
+        px, py, rx, ry = (
+            gaussian_filter1d(v, corner_sigma_m / step, mode="nearest") for v in (px, py, rx, ry)
+        )
+    dx, dy = np.gradient(px, s), np.gradient(py, s)
+    raw = np.arctan2(dy, dx)
+    jump = np.abs(np.angle(np.exp(1j * np.diff(raw))))
+    rev = np.zeros(len(s), dtype=np.int64)
+    np.cumsum(jump > 2.0, out=rev[1:])  # a U-turn at a node: the heading flips
+    return RouteGrid(s, px, py, rx, ry, np.unwrap(raw), rev)
+
+
+def fit_along_route(
+    s0: np.ndarray,
+    t: np.ndarray,
+    zx: np.ndarray,
+    zy: np.ndarray,
+    w: np.ndarray,
+    dr: DeadReckoning,
+    idx: np.ndarray,
+    grid: RouteGrid,
+    config,
+    iters: int = 4,
+) -> np.ndarray:
+    """Along-route distance of each fix of one stretch, with dead reckoning.
+
+    Gauss-Newton on a sparse linear least-squares problem, linearised on the route's
+    path at the current positions (``s0`` to start). Unknowns: per fix the along-route
+    distance ``s`` and the 2-D GPS bias ``b``, and, with steering, a heading offset
+    (drifting slowly); per stretch the lane offset ``l`` to the right of two-way roads,
+    the odometer's scale, the length the car cuts off a turn and the steering's scale.
+
+    - a fix at ``z`` observes ``p(s) + l·r(s) + b``, white noise ``gps_white_sigma_m``,
+      weighted by ``w``;
+    - ``b`` is first-order Gauss-Markov (``gps_bias_sigma_m``, ``gps_bias_tau_s``);
+    - the odometer observes ``s[i+1] - s[i]`` (``odometry_rel``, ``odometry_abs_m``),
+      less what a turn of ``Δθ`` changes: ``l·Δθ`` longer on a left turn, a cut
+      ``c·|Δθ|`` shorter on both (``odometry_turn_m`` of slack per radian);
+    - the heading turned observes the path's heading at ``s`` (``yaw_sigma_rad``), up to
+      the offset.
+
+    Parameters
+    ----------
+    s0
+        Starting along-route positions (m, the monotone fit).
+    t, zx, zy, w
+        Fix times (s, increasing), positions (m) and weights (0..1).
+    dr, idx
+        Dead reckoning of the trace and the fixes' indices into it.
+    grid
+        The route stretch (:func:`route_grid`).
+    config
+        A ``MatchConfig``.
+    iters
+        Most Gauss-Newton steps (it stops when no fix moves by 5 cm).
+
+    Returns
+    -------
+    numpy.ndarray
+        Along-route distance of each fix (m), within the grid.
+    """
+    cfg = config
+    o_ok = np.diff(dr.odo_gap[idx]) == 0
+    s0 = np.clip(np.asarray(s0, dtype=np.float64), grid.s[0], grid.s[-1])
+    if not o_ok.any():  # no distance known between any two of these fixes
+        return s0
+    s = _solve(s0, t, zx, zy, w, dr, idx, grid, cfg, iters, None)
+    if dr.yaw is None or cfg.yaw_sigma_rad <= 0:
+        return s
+    # the steering only where it agrees with the route the odometer placed the car on:
+    # a stuck sensor, a flipped sign or a far-off steering ratio would bend the fit
+    yaw = dr.yaw[idx]
+    h = grid.at(s)[4]
+    ok = (np.diff(dr.yaw_gap[idx]) == 0) & np.isfinite(np.diff(yaw))
+    ok &= np.diff(grid.reversal[np.searchsorted(grid.s, s)]) == 0
+    dh, dy = np.diff(h)[ok], np.diff(yaw)[ok]
+    turned, yy = float(np.abs(dh).sum()), float(dy @ dy)
+    if turned < 0.5 or yy <= 0:  # nothing to learn from the heading
+        return s
+    k = float(dh @ dy) / yy
+    if not 0.5 <= k <= 2.0 or float(((dh - k * dy) ** 2).sum()) > 0.25 * float(dh @ dh):
+        return s
+    return _solve(s, t, zx, zy, w, dr, idx, grid, cfg, iters, k)
+
+
+def _solve(s, t, zx, zy, w, dr, idx, grid, cfg, iters: int, kappa: float | None) -> np.ndarray:
+    """Gauss-Newton of :func:`fit_along_route` from ``s``; with the heading when
+    ``kappa`` (the steering's scale, estimated beforehand) is given."""
+    n = len(s)
+    use_yaw = kappa is not None
+    # unknowns: per fix (s, bx, by[, theta]) interleaved, so that the normal matrix is
+    # banded; then per stretch (lane, odometer scale, cut[, steering scale])
+    P = 4 if use_yaw else 3
+    f = np.arange(n) * P
+    fa, fb = f[:-1], f[1:]  # fix i, fix i + 1
+    iL, iK, iC, iY = n * P, n * P + 1, n * P + 2, n * P + 3
+    nl, nu = n * P, n * P + (4 if use_yaw else 3)
+    phi = np.exp(-np.diff(t) / cfg.gps_bias_tau_s)
+    wb = 1.0 / (cfg.gps_bias_sigma_m**2 * np.maximum(1.0 - phi * phi, 1e-9))
+    o_ok = np.diff(dr.odo_gap[idx]) == 0
+    dodo = np.where(o_ok, np.diff(dr.odo[idx]), 0.0)
+    vo = (cfg.odometry_rel * dodo) ** 2 + cfg.odometry_abs_m**2
+    wg = w / cfg.gps_white_sigma_m**2
+    if use_yaw:
+        yaw = dr.yaw[idx]
+        dyaw = np.diff(yaw)
+        y_ok = (np.diff(dr.yaw_gap[idx]) == 0) & np.isfinite(dyaw)
+        yaw = np.where(np.isfinite(yaw), yaw, 0.0)
+        vq = cfg.yaw_drift_rad_per_s**2 * np.diff(t) + (0.05 * np.nan_to_num(dyaw)) ** 2
+    one = np.ones(n)
+    lo, hi = grid.s[0], grid.s[-1]
+    for _ in range(iters):
+        px, py, rx, ry, h, dh_ds = grid.at(s)
+        tx, ty = np.cos(h), np.sin(h)
+        dhs = np.diff(h)
+        dh = np.abs(dhs)
+        lane_i = np.hypot(rx, ry)[:-1]
+        wo = np.where(o_ok, 1.0 / (vo + (cfg.odometry_turn_m * dh) ** 2), 0.0)
+        eqs = _Equations()
+        add = eqs.add
+        # the fixes
+        add([(f, tx), (f + 1, one), (iL, rx)], zx - px + tx * s, wg, n)
+        add([(f, ty), (f + 2, one), (iL, ry)], zy - py + ty * s, wg, n)
+        # odometer
+        add([(fb, 1.0), (fa, -1.0), (iK, -dodo), (iL, dhs * lane_i), (iC, -dh)], 0.0, wo, n - 1)
+        # GPS bias, both axes
+        for j in (1, 2):
+            add([(fb + j, 1.0), (fa + j, -phi)], 0.0, wb, n - 1)
+            add([(j, 1.0)], 0.0, 1.0 / cfg.gps_bias_sigma_m**2, 1)
+        # weak priors: odometer scale 1 (±5 %), lane offset and corner cut 0 (±3 m)
+        add([(iK, 1.0)], 1.0, 1.0 / 0.05**2, 1)
+        add([(iL, 1.0)], 0.0, 1.0 / 9.0, 1)
+        add([(iC, 1.0)], 0.0, 1.0 / 9.0, 1)
+        if use_yaw:
+            # heading: h(s) - k·yaw - theta = 0, linearised in s; theta drifts slowly and
+            # is free across a U-turn at a node
+            add([(f, dh_ds), (iY, -yaw), (f + 3, -1.0)], dh_ds * s - h, 1 / cfg.yaw_sigma_rad**2, n)
+            same = y_ok & (np.diff(grid.reversal[np.searchsorted(grid.s, s)]) == 0)
+            add([(fb + 3, 1.0), (fa + 3, -1.0)], 0.0, np.where(same, 1.0 / vq, 0.0), n - 1)
+            add([(iY, 1.0)], kappa, 1.0 / 0.1**2, 1)
+        A, b, wts = eqs.matrix(nu)
+        sol = _solve_arrow(A, wts, b, nl, 2 * P - 1)
+        s_new = np.clip(sol[f], lo, hi)
+        moved = float(np.max(np.abs(s_new - s)))
+        s = s_new
+        if moved < 0.05:
+            break
+    return s
+
+
+class _Equations:
+    """Rows of a weighted linear least-squares problem, added a block at a time."""
+
+    def __init__(self) -> None:
+        self.rows, self.cols, self.vals, self.rhs, self.wts = [], [], [], [], []
+        self.n = 0
+
+    def add(self, cols_vals, b, wt, m: int) -> None:
+        """``m`` equations ``sum(v * x[c]) = b`` of weight ``wt`` (each broadcast to m)."""
+        rows = self.n + np.arange(m)
+        for c, v in cols_vals:
+            self.rows.append(rows)
+            self.cols.append(np.broadcast_to(c, (m,)))
+            self.vals.append(np.broadcast_to(v, (m,)))
+        self.rhs.append(np.broadcast_to(b, (m,)))
+        self.wts.append(np.broadcast_to(wt, (m,)))
+        self.n += m
+
+    def matrix(self, nu: int):
+        """``(A, b, w)``: the system as a CSR matrix, right-hand side and weights."""
+        data = np.concatenate(self.vals)
+        ij = (np.concatenate(self.rows), np.concatenate(self.cols))
+        A = sparse.csr_matrix((data, ij), shape=(self.n, nu))
+        return A, np.concatenate(self.rhs), np.concatenate(self.wts)
+
+
+def _solve_arrow(A, wts: np.ndarray, b: np.ndarray, nl: int, bw: int) -> np.ndarray:
+    """Weighted least squares ``min |W^½ (A x - b)|`` whose normal matrix is banded
+    (half-bandwidth ``bw``) in its first ``nl`` unknowns and dense in the rest: banded
+    Cholesky for the first, a Schur complement for the few others."""
+    AtW = A.T.multiply(wts).tocsr()
+    N = (AtW @ A).tocoo()
+    g = AtW @ b
+    ll = (N.row < nl) & (N.col < nl) & (N.col >= N.row)
+    ab = np.zeros((bw + 1, nl))
+    ab[bw + N.row[ll] - N.col[ll], N.col[ll]] = N.data[ll]
+    Nd = N.tocsr()
+    Ngl = Nd[nl:, :nl].toarray()
+    Ngg = Nd[nl:, nl:].toarray()
+    X = solveh_banded(ab, np.column_stack([g[:nl], Ngl.T]), check_finite=False)
+    S = Ngg - Ngl @ X[:, 1:]
+    xg = np.linalg.solve(S, g[nl:] - Ngl @ X[:, 0])
+    return np.concatenate([X[:, 0] - X[:, 1:] @ xg, xg])
