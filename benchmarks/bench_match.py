@@ -352,7 +352,16 @@ def _plot_reliability(sim: dict, path: Path) -> None:
         y = [r["frac_correct"] for r in rows]
         n = np.array([r["n"] for r in rows], dtype=float)
         ax.plot(x, y, color=colour, lw=1, ls=ls)
-        ax.scatter(x, y, s=20 + 180 * np.sqrt(n / n.max()), color=colour, alpha=0.7, label=key)
+        hollow = "CAN" in key  # with CAN: open markers on a dotted line
+        ax.scatter(
+            x,
+            y,
+            s=20 + 180 * np.sqrt(n / n.max()),
+            facecolors="none" if hollow else colour,
+            edgecolors=colour,
+            alpha=0.7,
+            label=key,
+        )
     ax.axvline(0.9, color="0.8", lw=1)
     ax.set_xlim(0, 1.02)
     ax.set_ylim(0, 1.02)

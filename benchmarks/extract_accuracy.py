@@ -3,7 +3,7 @@
     .venv/bin/python benchmarks/extract_accuracy.py [--seeds 2 5] [--drives 4] [--minutes 10]
 
 For each seed: ``simulate`` (noisy 1 Hz GPS with bias, outages and outliers; CAN),
-``build_graph`` on the town, ``match_trace`` per drive, ``extract_drive`` with CAN, and
+``build_graph`` on the town, ``match_trace`` per drive (with its CAN, as the store job), ``extract_drive`` with CAN, and
 ``compare_features`` with ``truth/<drive>/features.parquet``. Run for the default
 ``ExtractConfig`` and for variants (``--variant key=value,...``); a variant that changes a
 feature definition (e.g. ``node_pass_m``) re-simulates so that the truth uses the same
@@ -94,7 +94,7 @@ def run_seed(
     for d in sorted((out / "drives").iterdir()):
         gps = read_gps(d / "gps.csv").df
         can = read_can(d / "can.csv").df
-        res = match_trace(g, gps)
+        res = match_trace(g, gps, can=can)  # as the store job: dead reckoning from CAN
         f = extract_drive(g, res.matched, res.route, can, cfg)
         f["drive_id"] = f"{seed}-{d.name}"
         t = pd.read_parquet(out / "truth" / d.name / "features.parquet")
@@ -171,7 +171,7 @@ def main() -> int:
         "",
         f"{len(args.seeds)} seeds × {args.drives} drives × {args.minutes:g} min = {hours:.1f} h of "
         "simulated driving; noisy 1 Hz GPS (white 2.5 m + Gauss-Markov bias 2 m / 60 s, outages, "
-        "outliers), CAN speed; simulate → build_graph → match_trace → extract_drive (with CAN) → "
+        "outliers), CAN speed and steering; simulate → build_graph → match_trace (with CAN) → extract_drive (with CAN) → "
         f"compare with `truth/*/features.parquet` ({results[names[0]]['rows']} grid rows).",
         "",
         "| metric | target | " + " | ".join(names) + " |",
