@@ -274,6 +274,14 @@ def main(argv=None) -> int:
     if args.quick:
         names = names[:8]
     config = MatchConfig()
+    # the compiled HMM loops load once per process (numba import, cached code): counted
+    # here, not in the first long track's time (mapfeat.match._kernels)
+    from mapfeat.match import _kernels
+
+    c0 = time.process_time()
+    kernels_ok = _kernels.load() is not None
+    load_s = time.process_time() - c0
+    print(f"compiled HMM loops: {'loaded' if kernels_ok else 'unavailable'} in {load_s:.2f} CPU-s")
     print(f"Kubička: {len(names)} tracks", flush=True)
     df, phases = bench_kubicka(names, config, periods)
     ok = df[df["seconds"].notna()] if "seconds" in df else df.iloc[:0]
@@ -291,6 +299,8 @@ def main(argv=None) -> int:
         "median_track_points_per_s": float((ok["fixes"] / ok["seconds"]).median()),
         "seconds": total_s,
         "phase_seconds": phases,
+        "compiled_hmm_loops": kernels_ok,
+        "compiled_load_cpu_s": load_s,
         "config": config.to_dict(),
     }
     for p in periods:
@@ -401,6 +411,12 @@ def _markdown(res, periods) -> str:
         f"{s['seconds']:.1f} s matching",
         f"- time split: candidates {ph['candidates_s']:.2f} s, routing {ph['routing_s']:.2f} s, "
         f"Viterbi + posteriors {ph['viterbi_s']:.2f} s, output {ph['output_s']:.2f} s",
+        "- compiled HMM loops (numba): "
+        + (
+            f"loaded in {s['compiled_load_cpu_s']:.2f} CPU-s once per process, not counted above"
+            if s.get("compiled_hmm_loops")
+            else "unavailable: numpy loops"
+        ),
         f"- peak RSS of the benchmark process: {s['peak_rss_mb']:.0f} MB",
         "",
         "| track | fixes | correct | " + " | ".join(f"{p} s" for p in periods) + " | points/s |",

@@ -82,7 +82,21 @@ def driven_length(graph, res):
 
 
 # --------------------------------------------------------------------------- hmm core
-def test_viterbi_matches_brute_force():
+@pytest.fixture(params=["numpy", "compiled"])
+def hmm_loops(request, monkeypatch):
+    """Run the HMM with its numpy loops, or with the compiled ones (numba) at any size."""
+    from mapfeat.match import _kernels
+
+    if request.param == "numpy":
+        monkeypatch.setattr(_kernels, "compiled", lambda n: None)
+    else:
+        if _kernels.load() is None:
+            pytest.skip("numba cannot be imported here")
+        monkeypatch.setattr(_kernels, "compiled", lambda n: _kernels.load())
+    return request.param
+
+
+def test_viterbi_matches_brute_force(hmm_loops):
     rng = np.random.default_rng(0)
     n, k = 5, 3
     emit = rng.normal(size=(n, k))
@@ -109,7 +123,7 @@ def test_viterbi_matches_brute_force():
     np.testing.assert_allclose(post, marg[np.arange(n), state], rtol=1e-9)
 
 
-def test_posteriors_survive_underflow_of_the_scaled_messages():
+def test_posteriors_survive_underflow_of_the_scaled_messages(hmm_loops):
     # step 1 -> 2 only from state 0, at a cost of 2000 nats: in linear space every
     # message from the chosen state underflows to 0, so the log-space fallback runs
     from scipy.special import logsumexp
@@ -131,7 +145,7 @@ def test_posteriors_survive_underflow_of_the_scaled_messages():
         np.testing.assert_allclose(post[t], np.exp(logsumexp(mine) - total), rtol=1e-9)
 
 
-def test_viterbi_breaks_where_no_transition():
+def test_viterbi_breaks_where_no_transition(hmm_loops):
     emit = np.array([[0.0, -1.0], [-1.0, 0.0], [0.0, -5.0], [-5.0, 0.0]])
     trans = np.zeros((3, 2, 2))
     trans[1] = -np.inf  # no move from step 1 to step 2
@@ -140,6 +154,44 @@ def test_viterbi_breaks_where_no_transition():
     assert state[2] == 0 and state[3] == 1
     post = posteriors(emit, trans, seg, state)
     assert np.all((post >= 0) & (post <= 1))
+
+
+def test_compiled_hmm_loops_give_the_numpy_loops_results(monkeypatch):
+    # random chains with padded states, impossible moves, breaks and a 2000-nat move:
+    # the same states and segments, posteriors equal to rounding
+    from mapfeat.match import _kernels
+
+    if _kernels.load() is None:
+        pytest.skip("numba cannot be imported here")
+    rng = np.random.default_rng(5)
+    n, k = 3000, 16
+    emit = rng.normal(0, 3, size=(n, k))
+    emit[rng.random((n, k)) < 0.3] = -np.inf
+    emit[np.arange(n), rng.integers(0, k, n)] = rng.normal(0, 3, n)  # one state at least
+    trans = rng.normal(0, 5, size=(n - 1, k, k)).astype(np.float32)
+    trans[rng.random((n - 1, k, k)) < 0.2] = -np.inf
+    trans[rng.integers(0, n - 1, 20)] = -np.inf  # breaks
+    trans[100] -= 2000.0
+    out = {}
+    for name, kern in (("numpy", None), ("compiled", _kernels.load())):
+        monkeypatch.setattr(_kernels, "compiled", lambda n, kern=kern: kern)
+        state, seg = viterbi(emit, trans)
+        out[name] = (state, seg, posteriors(emit, trans, seg, state))
+    np.testing.assert_array_equal(out["numpy"][0], out["compiled"][0])
+    np.testing.assert_array_equal(out["numpy"][1], out["compiled"][1])
+    assert out["numpy"][1].max() >= 15
+    np.testing.assert_allclose(out["numpy"][2], out["compiled"][2], rtol=1e-9, atol=1e-12)
+
+
+def test_compiled_hmm_loops_load_for_long_chains_only(monkeypatch):
+    from mapfeat.match import _kernels
+
+    if _kernels.load() is None:
+        pytest.skip("numba cannot be imported here")
+    _kernels.load.cache_clear()
+    assert _kernels.compiled(_kernels.MIN_STEPS - 1) is None  # a short trace: numpy
+    assert _kernels.compiled(_kernels.MIN_STEPS) is not None  # a long one loads them
+    assert _kernels.compiled(10) is not None  # and once loaded they serve every chain
 
 
 # --------------------------------------------------------------------------- hand-built graphs

@@ -10,6 +10,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from mapfeat.match import _kernels
+
 __all__ = ["viterbi", "posteriors"]
 
 
@@ -37,9 +39,13 @@ def viterbi(emit: np.ndarray, trans: np.ndarray) -> tuple[np.ndarray, np.ndarray
     segment = np.zeros(n, dtype=np.int32)
     if n == 0:
         return state, segment
-    back = np.zeros((n, k), dtype=np.int64)
     starts = np.zeros(n, dtype=bool)
     starts[0] = True
+    kern = _kernels.compiled(n)
+    if kern is not None:
+        kern.viterbi_loop(emit, trans, state, starts)
+        return state, (np.cumsum(starts) - 1).astype(np.int32)
+    back = np.zeros((n, k), dtype=np.int64)
     cols = np.arange(k)
     delta = emit[0].copy()
     ends = []
@@ -113,6 +119,21 @@ def posteriors(
     alpha = np.empty((n, k))
     a = em[0] / em[0].sum()
     alpha[0] = a
+    beta = np.empty((n, k))
+    beta[n - 1] = 1.0
+    kern = _kernels.compiled(n)
+    if kern is not None:
+        # the compiled passes stop at a step whose scaled message underflowed: that
+        # step in log space here, then on
+        t = kern.forward_loop(tr, em, new_seg, alpha, 1)
+        while t < n:
+            alpha[t] = _log_forward(_log(alpha[t - 1]), trans[t - 1], emit[t])
+            t = kern.forward_loop(tr, em, new_seg, alpha, t + 1)
+        t = kern.backward_loop(tr, new_seg, beta, n - 2)
+        while t >= 0:
+            beta[t] = _log_backward(_log(beta[t + 1]), trans[t], emit[t + 1])
+            t = kern.backward_loop(tr, new_seg, beta, t - 1)
+        return _posterior(alpha, beta, trans, emit, new_seg, state)
     vsum = np.add.reduce  # as in viterbi: the loops are per-call overhead bound
     starts = new_seg.tolist()
     for t in range(1, n):
@@ -126,9 +147,7 @@ def posteriors(
             else:
                 a /= z
         alpha[t] = a
-    beta = np.empty((n, k))
     b = np.ones(k)
-    beta[n - 1] = b
     for t in range(n - 2, -1, -1):
         if starts[t + 1]:
             b = np.ones(k)
@@ -141,6 +160,11 @@ def posteriors(
                 nb /= z
             b = nb
         beta[t] = b
+    return _posterior(alpha, beta, trans, emit, new_seg, state)
+
+
+def _posterior(alpha, beta, trans, emit, new_seg, state) -> np.ndarray:
+    n = len(alpha)
     p = alpha * beta
     z = p.sum(axis=1)
     ok = z > 0

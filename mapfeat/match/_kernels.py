@@ -1,0 +1,149 @@
+"""Compiled inner loops of the HMM (numba), with the numpy loops as the fallback.
+
+The Viterbi recursion and the forward and backward passes are sequential over the
+steps, and with at most 16 states a step is a few hundred flops: in numpy each step is
+bound by the cost of its half-dozen calls (≈ 10 µs), in a compiled loop by the flops
+(≈ 0.3 µs). ``viterbi_loop`` and ``forward_loop`` / ``backward_loop`` do exactly what the
+numpy loops in :mod:`mapfeat.match.hmm` do, in the same order (first maximum wins a
+tie), so the states are the same; sums are taken in index order, so posteriors can
+differ from numpy's matrix products in the last bits.
+
+Loading them costs ≈ 0.7 s once per process (importing numba, reading the compiled code
+from ``__pycache__``; the first compile, once per installation, ≈ 3 s), which a short
+trace would not earn back (numpy: ≈ 27 µs a step). So :func:`compiled` loads them on the
+first HMM of at least ``MIN_STEPS`` steps and uses them for every HMM after that; before,
+and where numba cannot be imported, :mod:`~mapfeat.match.hmm` runs its numpy loops.
+"""
+
+from __future__ import annotations
+
+import functools
+import types
+
+import numpy as np
+
+__all__ = ["MIN_STEPS", "compiled", "load"]
+
+#: Steps of the first HMM that is worth loading the compiled loops for (≈ 0.05 s of numpy).
+MIN_STEPS = 2000
+
+
+def _viterbi_loop(emit, trans, state, starts):
+    """Viterbi with breaks: fills ``state`` and ``starts`` (a segment starts there)."""
+    n, k = emit.shape
+    back = np.zeros((n, k), dtype=np.int64)
+    ends = np.zeros((n, 2), dtype=np.int64)
+    delta = emit[0].copy()
+    best = np.empty(k)
+    nb = np.empty(k, dtype=np.int64)
+    m = 0
+    for t in range(n - 1):
+        alive = False
+        for j in range(k):
+            bi = 0
+            bv = delta[0] + np.float64(trans[t, 0, j])
+            for i in range(1, k):
+                v = delta[i] + np.float64(trans[t, i, j])
+                if v > bv:
+                    bv = v
+                    bi = i
+            nb[j] = bi
+            best[j] = bv + emit[t + 1, j]
+            if best[j] > -np.inf:
+                alive = True
+        if not alive:
+            ends[m, 0] = t
+            ends[m, 1] = np.argmax(delta)
+            m += 1
+            starts[t + 1] = True
+            for j in range(k):
+                delta[j] = emit[t + 1, j]
+        else:
+            for j in range(k):
+                back[t + 1, j] = nb[j]
+                delta[j] = best[j]
+    ends[m, 0] = n - 1
+    ends[m, 1] = np.argmax(delta)
+    # backtrack each segment from its end
+    for e in range(m + 1):
+        t = ends[e, 0]
+        state[t] = ends[e, 1]
+        while not starts[t]:
+            state[t - 1] = back[t, state[t]]
+            t -= 1
+
+
+def _forward_loop(tr, em, starts, alpha, t0):
+    """Scaled forward pass from step ``t0`` (``alpha[t0 - 1]`` known); returns the first
+    step whose message underflowed (the caller takes it in log space), or ``n``."""
+    n, k = alpha.shape
+    a = np.empty(k)
+    for t in range(t0, n):
+        if starts[t]:
+            z = 0.0
+            for j in range(k):
+                z += em[t, j]
+            for j in range(k):
+                alpha[t, j] = em[t, j] / z
+            continue
+        z = 0.0
+        for j in range(k):
+            s = 0.0
+            for i in range(k):
+                s += alpha[t - 1, i] * np.float64(tr[t - 1, i, j])
+            a[j] = s
+            z += s
+        if not z > 0:
+            return t
+        for j in range(k):
+            alpha[t, j] = a[j] / z
+    return n
+
+
+def _backward_loop(tr, starts, beta, t0):
+    """Scaled backward pass from step ``t0`` down (``beta[t0 + 1]`` known); returns the
+    first step whose message underflowed, or -1."""
+    n, k = beta.shape
+    b = np.empty(k)
+    for t in range(t0, -1, -1):
+        if starts[t + 1]:
+            for j in range(k):
+                beta[t, j] = 1.0
+            continue
+        z = 0.0
+        for i in range(k):
+            s = 0.0
+            for j in range(k):
+                s += np.float64(tr[t, i, j]) * beta[t + 1, j]
+            b[i] = s
+            z += s
+        if not z > 0:
+            return t
+        for i in range(k):
+            beta[t, i] = b[i] / z
+    return -1
+
+
+@functools.cache
+def load() -> types.SimpleNamespace | None:
+    """The compiled loops (``viterbi_loop``, ``forward_loop``, ``backward_loop``), or
+    ``None`` where numba cannot be imported. Loaded once per process."""
+    try:
+        from numba import njit
+    except Exception:  # numba is a dependency; without it the numpy loops still work
+        return None
+    # cache=True: compiled once per installation (into __pycache__), not per process
+    jit = njit(cache=True, nogil=True)
+    return types.SimpleNamespace(
+        viterbi_loop=jit(_viterbi_loop),
+        forward_loop=jit(_forward_loop),
+        backward_loop=jit(_backward_loop),
+    )
+
+
+def compiled(n_steps: int) -> types.SimpleNamespace | None:
+    """The compiled loops for an HMM of ``n_steps`` steps, or ``None`` (numpy): loaded
+    for the first HMM of at least ``MIN_STEPS`` steps, used for all once loaded."""
+    if n_steps >= MIN_STEPS or load.cache_info().currsize:
+        return load()
+    return None
