@@ -183,7 +183,7 @@ def test_compiled_hmm_loops_give_the_numpy_loops_results(monkeypatch):
     np.testing.assert_allclose(out["numpy"][2], out["compiled"][2], rtol=1e-9, atol=1e-12)
 
 
-def test_compiled_hmm_loops_load_for_long_chains_only(monkeypatch):
+def test_compiled_hmm_loops_serve_long_chains_only():
     from mapfeat.match import _kernels
 
     if _kernels.load() is None:
@@ -191,7 +191,9 @@ def test_compiled_hmm_loops_load_for_long_chains_only(monkeypatch):
     _kernels.load.cache_clear()
     assert _kernels.compiled(_kernels.MIN_STEPS - 1) is None  # a short trace: numpy
     assert _kernels.compiled(_kernels.MIN_STEPS) is not None  # a long one loads them
-    assert _kernels.compiled(10) is not None  # and once loaded they serve every chain
+    # and a short one stays on numpy after: the output bits never depend on what the
+    # process matched before (engines are compared byte for byte, test_scale.py)
+    assert _kernels.compiled(10) is None
 
 
 # --------------------------------------------------------------------------- hand-built graphs
@@ -996,6 +998,8 @@ def test_odometry_can_be_switched_off_and_is_a_bool():
     )
     with pytest.raises(ConfigError, match="odometry"):
         MatchConfig(odometry=1)
+    with pytest.raises(ConfigError, match="gps_bias_tau_s"):
+        MatchConfig(gps_bias_tau_s=0.0)
 
 
 @pytest.mark.slow

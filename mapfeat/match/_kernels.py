@@ -8,11 +8,13 @@ numpy loops in :mod:`mapfeat.match.hmm` do, in the same order (first maximum win
 tie), so the states are the same; sums are taken in index order, so posteriors can
 differ from numpy's matrix products in the last bits.
 
-Loading them costs ≈ 0.7 s once per process (importing numba, reading the compiled code
-from ``__pycache__``; the first compile, once per installation, ≈ 3 s), which a short
-trace would not earn back (numpy: ≈ 27 µs a step). So :func:`compiled` loads them on the
-first HMM of at least ``MIN_STEPS`` steps and uses them for every HMM after that; before,
-and where numba cannot be imported, :mod:`~mapfeat.match.hmm` runs its numpy loops.
+Loading them costs ≈ 1.5 s once per process (importing numba, reading the compiled
+code from ``__pycache__``; the first compile, once per installation, ≈ 4 s), which a
+short trace would not earn back (numpy: ≈ 27 µs a step). So :func:`compiled` gives them
+for HMMs of at least ``MIN_STEPS`` steps only, loading them on the first. The choice
+depends on the HMM alone, never on what the process matched before: a drive's output is
+the same bits in any worker (the two differ in the last bits of ``prob``). Where numba
+cannot be imported, :mod:`~mapfeat.match.hmm` runs its numpy loops at every size.
 """
 
 from __future__ import annotations
@@ -22,7 +24,7 @@ import types
 
 import numpy as np
 
-__all__ = ["MIN_STEPS", "compiled", "load"]
+__all__ = ["MIN_STEPS", "compiled", "contiguous", "load"]
 
 #: Steps of the first HMM that is worth loading the compiled loops for (≈ 0.05 s of numpy).
 MIN_STEPS = 2000
@@ -124,6 +126,15 @@ def _backward_loop(tr, starts, beta, t0):
     return -1
 
 
+#: The types the loops are compiled for, eagerly at load, so that no compile ever lands
+#: in the middle of a match (:func:`contiguous` gives the arrays these types).
+_SIGS = {
+    "viterbi": "void(f8[:, ::1], f8[:, :, ::1], i8[::1], b1[::1])",
+    "forward": "i8(f8[:, :, ::1], f8[:, ::1], b1[::1], f8[:, ::1], i8)",
+    "backward": "i8(f8[:, :, ::1], b1[::1], f8[:, ::1], i8)",
+}
+
+
 @functools.cache
 def load() -> types.SimpleNamespace | None:
     """The compiled loops (``viterbi_loop``, ``forward_loop``, ``backward_loop``), or
@@ -132,18 +143,25 @@ def load() -> types.SimpleNamespace | None:
         from numba import njit
     except Exception:  # numba is a dependency; without it the numpy loops still work
         return None
-    # cache=True: compiled once per installation (into __pycache__), not per process
-    jit = njit(cache=True, nogil=True)
+
+    def jit(name, fn):
+        # cache=True: compiled once per installation (into __pycache__), not per process
+        return njit([_SIGS[name]], cache=True, nogil=True)(fn)
+
     return types.SimpleNamespace(
-        viterbi_loop=jit(_viterbi_loop),
-        forward_loop=jit(_forward_loop),
-        backward_loop=jit(_backward_loop),
+        viterbi_loop=jit("viterbi", _viterbi_loop),
+        forward_loop=jit("forward", _forward_loop),
+        backward_loop=jit("backward", _backward_loop),
     )
 
 
+def contiguous(a: np.ndarray) -> np.ndarray:
+    """``a`` as a C-contiguous float64 array, the compiled loops' type (a float32
+    transition array is widened exactly: the loops compute in float64 either way)."""
+    return np.ascontiguousarray(a, dtype=np.float64)
+
+
 def compiled(n_steps: int) -> types.SimpleNamespace | None:
-    """The compiled loops for an HMM of ``n_steps`` steps, or ``None`` (numpy): loaded
-    for the first HMM of at least ``MIN_STEPS`` steps, used for all once loaded."""
-    if n_steps >= MIN_STEPS or load.cache_info().currsize:
-        return load()
-    return None
+    """The compiled loops for an HMM of ``n_steps`` steps: for ``MIN_STEPS`` or more
+    (``None`` below, or without numba: the numpy loops)."""
+    return load() if n_steps >= MIN_STEPS else None

@@ -117,6 +117,25 @@ class MatchConfig:
     smooth_window_m
         How far (m along the route) beyond its kept neighbours a fix's own projection
         may lie in the monotone fit.
+    odometry
+        With a CAN log (or the trace's own ``speed_kmh``), place the fixes along the
+        route by dead reckoning (:func:`mapfeat.match.odometry.fit_along_route`): the
+        wheel speed as an odometer, the steering as the heading turned, the GPS bias as
+        a 2-D Gauss-Markov process. Off: the monotone fit alone.
+    odometry_rel, odometry_abs_m, odometry_turn_m
+        Odometer noise per step between fixes: relative (tyre radius), absolute (m),
+        and m per radian turned (the car's path against the centre line at a turn).
+    corner_sigma_m
+        The route's corners are rounded by a Gaussian of this sigma (m along the route)
+        for the dead-reckoning fit: cars do not drive a polyline's corners.
+    gps_white_sigma_m, gps_bias_sigma_m, gps_bias_tau_s
+        The GPS error model of that fit: white noise per axis (m), and the bias per axis
+        (m) with its correlation time (s).
+    yaw_sigma_rad, yaw_drift_rad_per_s
+        Heading turned (from the steering) against the path's heading: its noise (rad)
+        and the drift of its offset (rad/√s).
+    steering_ratio, wheelbase_m
+        Nominal vehicle for the steering's heading (the fit estimates the scale).
     window
         Number of HMM steps per batched shortest-path search (a tuning knob).
     """
@@ -182,7 +201,20 @@ class MatchConfig:
                 raise ConfigError(f"MatchConfig.{f.name} must be a finite number, got {v!r}")
             if v < 0:
                 raise ConfigError(f"MatchConfig.{f.name} must be >= 0, got {v!r}")
-        for name in ("sigma_z", "beta", "k", "search_radius_m", "window", "max_speed_mps"):
+        for name in (
+            "sigma_z",
+            "beta",
+            "k",
+            "search_radius_m",
+            "window",
+            "max_speed_mps",
+            "odometry_abs_m",
+            "gps_white_sigma_m",
+            "gps_bias_sigma_m",
+            "gps_bias_tau_s",
+            "steering_ratio",
+            "wheelbase_m",
+        ):
             v = getattr(self, name)
             if v is not None and v <= 0:
                 raise ConfigError(f"MatchConfig.{name} must be > 0, got {v!r}")

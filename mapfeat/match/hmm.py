@@ -43,7 +43,8 @@ def viterbi(emit: np.ndarray, trans: np.ndarray) -> tuple[np.ndarray, np.ndarray
     starts[0] = True
     kern = _kernels.compiled(n)
     if kern is not None:
-        kern.viterbi_loop(emit, trans, state, starts)
+        c = _kernels.contiguous
+        kern.viterbi_loop(c(emit), c(trans), state, starts)
         return state, (np.cumsum(starts) - 1).astype(np.int32)
     back = np.zeros((n, k), dtype=np.int64)
     cols = np.arange(k)
@@ -123,6 +124,7 @@ def posteriors(
     beta[n - 1] = 1.0
     kern = _kernels.compiled(n)
     if kern is not None:
+        tr, em = _kernels.contiguous(tr), _kernels.contiguous(em)
         # the compiled passes stop at a step whose scaled message underflowed: that
         # step in log space here, then on
         t = kern.forward_loop(tr, em, new_seg, alpha, 1)
