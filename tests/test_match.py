@@ -941,6 +941,11 @@ def test_dead_reckoning_integrates_speed_and_steering():
     # fixes outside the bus's span: nothing known around them
     dr = dead_reckoning(np.array([-1.0, 0.5, 1.5, 11.0, 12.0]), t, np.full(len(t), 36.0))
     assert (np.diff(dr.odo_gap) != 0).tolist() == [True, False, True, True]
+    # an unreadable CAN time is no sample; the others still count
+    tn = t.copy()
+    tn[30] = np.nan
+    dr = dead_reckoning(fix_t, tn, np.full(len(t), 36.0))
+    assert np.allclose(dr.odo - dr.odo[0], 10.0 * (fix_t - fix_t[0]))
     # the GPS's own speed without a bus: the trapezoid rule on the fixes
     dr = dead_reckoning(np.array([0.0, 1.0, 3.0]), gps_speed_kmh=np.array([0.0, 36.0, 36.0]))
     assert np.allclose(dr.odo, [0.0, 5.0, 25.0])

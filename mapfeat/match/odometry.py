@@ -21,7 +21,14 @@ from scipy import sparse
 from scipy.linalg import solveh_banded
 from scipy.ndimage import gaussian_filter1d
 
-__all__ = ["DeadReckoning", "dead_reckoning", "RouteGrid", "route_grid", "fit_along_route"]
+__all__ = [
+    "DeadReckoning",
+    "dead_reckoning",
+    "can_times",
+    "RouteGrid",
+    "route_grid",
+    "fit_along_route",
+]
 
 
 @dataclass(frozen=True)
@@ -94,9 +101,12 @@ def dead_reckoning(
         ``None`` when there is neither CAN nor a GPS speed.
     """
     t_fix = np.asarray(t_fix, dtype=np.float64)
-    if can_t is not None and can_speed_kmh is not None and len(can_t) > 1:
-        o = np.argsort(can_t, kind="stable")
-        t = np.asarray(can_t, dtype=np.float64)[o]
+    if can_t is not None and can_speed_kmh is not None:
+        can_t = np.asarray(can_t, dtype=np.float64)
+        o = np.flatnonzero(np.isfinite(can_t))  # an unreadable time: not a sample
+        o = o[np.argsort(can_t[o], kind="stable")]
+    if can_t is not None and can_speed_kmh is not None and len(o) > 1:
+        t = can_t[o]
         v = np.asarray(can_speed_kmh, dtype=np.float64)[o] / 3.6
         v = np.where(v >= 0, v, np.nan)
         odo, gap = _cumulative(t, v, max_dt_s)
