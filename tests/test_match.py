@@ -183,6 +183,35 @@ def test_compiled_hmm_loops_give_the_numpy_loops_results(monkeypatch):
     np.testing.assert_allclose(out["numpy"][2], out["compiled"][2], rtol=1e-9, atol=1e-12)
 
 
+def test_compiled_hmm_loops_without_a_writable_cache(monkeypatch):
+    # numba raises at decoration when no cache location is writable: compile in memory
+    numba = pytest.importorskip("numba")
+    from mapfeat.match import _kernels
+
+    real = numba.njit
+
+    def njit(*a, cache=False, **kw):
+        if cache:
+            raise RuntimeError("cannot cache function: no locator available")
+        return real(*a, cache=False, **kw)
+
+    monkeypatch.setattr(numba, "njit", njit)
+    _kernels.load.cache_clear()
+    try:
+        kern = _kernels.load()
+        assert kern is not None
+        emit = np.log(np.random.default_rng(0).random((6, 3)))
+        trans = np.log(np.random.default_rng(1).random((5, 3, 3)))
+        state = np.zeros(6, dtype=np.int64)
+        starts = np.zeros(6, dtype=bool)
+        starts[0] = True
+        kern.viterbi_loop(emit, trans, state, starts)
+        monkeypatch.setattr(_kernels, "compiled", lambda n: None)
+        assert state.tolist() == viterbi(emit, trans)[0].tolist()
+    finally:
+        _kernels.load.cache_clear()
+
+
 def test_compiled_hmm_loops_serve_long_chains_only():
     from mapfeat.match import _kernels
 

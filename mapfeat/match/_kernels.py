@@ -144,15 +144,22 @@ def load() -> types.SimpleNamespace | None:
     except Exception:  # numba is a dependency; without it the numpy loops still work
         return None
 
-    def jit(name, fn):
+    def jit(name, fn, cache):
         # cache=True: compiled once per installation (into __pycache__), not per process
-        return njit([_SIGS[name]], cache=True, nogil=True)(fn)
+        return njit([_SIGS[name]], cache=cache, nogil=True)(fn)
 
-    return types.SimpleNamespace(
-        viterbi_loop=jit("viterbi", _viterbi_loop),
-        forward_loop=jit("forward", _forward_loop),
-        backward_loop=jit("backward", _backward_loop),
-    )
+    # no writable cache location (a read-only install without a home): compile in
+    # memory; a compiler that fails: the numpy loops
+    for cache in (True, False):
+        try:
+            return types.SimpleNamespace(
+                viterbi_loop=jit("viterbi", _viterbi_loop, cache),
+                forward_loop=jit("forward", _forward_loop, cache),
+                backward_loop=jit("backward", _backward_loop, cache),
+            )
+        except Exception:
+            continue
+    return None
 
 
 def contiguous(a: np.ndarray) -> np.ndarray:
