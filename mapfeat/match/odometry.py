@@ -101,11 +101,12 @@ def dead_reckoning(
         ``None`` when there is neither CAN nor a GPS speed.
     """
     t_fix = np.asarray(t_fix, dtype=np.float64)
+    o = np.zeros(0, dtype=np.int64)  # the CAN samples used, in time order
     if can_t is not None and can_speed_kmh is not None:
         can_t = np.asarray(can_t, dtype=np.float64)
         o = np.flatnonzero(np.isfinite(can_t))  # an unreadable time: not a sample
         o = o[np.argsort(can_t[o], kind="stable")]
-    if can_t is not None and can_speed_kmh is not None and len(o) > 1:
+    if len(o) > 1:
         t = can_t[o]
         v = np.asarray(can_speed_kmh, dtype=np.float64)[o] / 3.6
         v = np.where(v >= 0, v, np.nan)
@@ -162,6 +163,8 @@ class RouteGrid:
         rounded alike: the lane offset's direction.
     heading
         Heading of the rounded path, unwrapped (rad).
+    turn_rate
+        Its derivative along the route (rad/m).
     reversal
         Count of reversals (a U-turn at a node) up to each sample.
     """
@@ -172,10 +175,11 @@ class RouteGrid:
     rx: np.ndarray
     ry: np.ndarray
     heading: np.ndarray
+    turn_rate: np.ndarray
     reversal: np.ndarray
 
     def at(self, s: np.ndarray):
-        """Path point, lane direction and heading at each ``s``."""
+        """Path point, lane direction, heading and turn rate at each ``s``."""
         g = self.s
         return (
             np.interp(s, g, self.x),
@@ -183,7 +187,7 @@ class RouteGrid:
             np.interp(s, g, self.rx),
             np.interp(s, g, self.ry),
             np.interp(s, g, self.heading),
-            np.interp(s, g, np.gradient(self.heading, g)),
+            np.interp(s, g, self.turn_rate),
         )
 
 
@@ -209,7 +213,8 @@ def route_grid(graph, edges: np.ndarray, cum: np.ndarray, corner_sigma_m: float)
     jump = np.abs(np.angle(np.exp(1j * np.diff(raw))))
     rev = np.zeros(len(s), dtype=np.int64)
     np.cumsum(jump > 2.0, out=rev[1:])  # a U-turn at a node: the heading flips
-    return RouteGrid(s, px, py, rx, ry, np.unwrap(raw), rev)
+    heading = np.unwrap(raw)
+    return RouteGrid(s, px, py, rx, ry, heading, np.gradient(heading, s), rev)
 
 
 def fit_along_route(
