@@ -124,8 +124,11 @@ def bench_memory(config):
 SIM_SEEDS = (7, 11, 13, 17, 19)
 
 
-def bench_simulated(hz_list=(1.0, 10.0), minutes=8.0, config=None, seeds=SIM_SEEDS, can=False):
-    """Score the matcher on simulated drives; ``can``: give it each drive's CAN log."""
+def bench_simulated(
+    hz_list=(1.0, 10.0), minutes=8.0, config=None, seeds=SIM_SEEDS, can=False, can_lag_s=0.0
+):
+    """Score the matcher on simulated drives; ``can``: give it each drive's CAN log,
+    its clock ``can_lag_s`` late against the GPS's."""
     import tempfile
 
     from mapfeat.graph import build_graph
@@ -152,6 +155,9 @@ def bench_simulated(hz_list=(1.0, 10.0), minutes=8.0, config=None, seeds=SIM_SEE
                 for d in sorted(os.listdir(Path(tmp) / "drives")):
                     df, _ = read_gps(Path(tmp) / "drives" / d / "gps.csv")
                     c = read_can(Path(tmp) / "drives" / d / "can.csv")[0] if can else None
+                    if c is not None and can_lag_s:
+                        lag = pd.Timedelta(seconds=can_lag_s)
+                        c = c.assign(ts=pd.to_datetime(c["ts"], utc=True) + lag)
                     res = m.match(df, c)
                     sc_d = score_simulated_drive(g, res, tmp, d)
                     sc_d["floor"] = projection_floor(g, tmp, d)
@@ -171,6 +177,7 @@ def bench_simulated(hz_list=(1.0, 10.0), minutes=8.0, config=None, seeds=SIM_SEE
             "on_true_edge_per_seed": per_seed,
             "on_true_edge": float(known["correct"].mean()),
             "on_true_edge_tol": float(known["correct_tol"].mean()),
+            "along_route_error_m": float(known["s_err_m"].abs().mean()),
             "node_tol_m": NODE_TOL_M,
             "projection_floor": float(known["floor"].mean()),
             "by_node_dist": [
@@ -315,6 +322,18 @@ def main(argv=None) -> int:
             results["simulated"] = bench_simulated()
             with_can = bench_simulated(can=True)
             results["simulated"].update({f"{k} (with CAN)": v for k, v in with_can.items()})
+            # a CAN clock 0.5 s late against the GPS's, with and without its estimate
+            for est in (True, False):
+                late = bench_simulated(
+                    hz_list=(1.0,),
+                    can=True,
+                    can_lag_s=0.5,
+                    config=None if est else MatchConfig(can_offset_max_s=0.0),
+                )
+                tag = "offset estimated" if est else "offset not estimated"
+                results["simulated"].update(
+                    {f"{k} (with CAN 0.5 s late, {tag})": v for k, v in late.items()}
+                )
             old = bench_simulated(
                 config=MatchConfig(smooth_along_route=False, stop_radius_factor=0.0)
             )
@@ -448,7 +467,8 @@ def _markdown(res, periods) -> str:
                 f"- {hz}: {v['fixes']} fixes, on the true edge **{v['on_true_edge']:.4f}** "
                 f"(strict), {v['on_true_edge_tol']:.4f} within {v['node_tol_m']:g} m along "
                 f"the route; the fixes' own projection onto the true route: "
-                f"{v['projection_floor']:.4f}; prob ≥ 0.9 on {v['prob_ge_0.9_share']:.1%} of "
+                f"{v['projection_floor']:.4f}; mean along-route error "
+                f"{v.get('along_route_error_m', float('nan')):.2f} m; prob ≥ 0.9 on {v['prob_ge_0.9_share']:.1%} of "
                 f"fixes, of which {v['prob_ge_0.9_correct']:.1%} on the true edge"
             )
             if "on_true_edge_per_seed" in v:

@@ -981,6 +981,86 @@ def test_dead_reckoning_integrates_speed_and_steering():
     assert dead_reckoning(fix_t) is None
 
 
+def _stop_and_go(seed, lag_s, minutes=8.0):
+    """A car that stops and starts every 40-70 s (speeds up to 8-16 m/s), its CAN
+    stamped ``lag_s`` late, and its along-route position as the GPS gives it: a
+    Gauss-Markov bias (2 m, 60 s) plus 1 m of white noise, 1 Hz. Returns the fix
+    times, the positions and the CAN odometer."""
+    from mapfeat.match.odometry import can_odometer
+
+    rng = np.random.default_rng(seed)
+    tc = np.arange(0.0, minutes * 60.0, 0.1)
+    v = np.zeros(len(tc))
+    t0 = 0.0
+    while t0 < tc[-1]:
+        dur, top = rng.uniform(40.0, 70.0), rng.uniform(8.0, 16.0)
+        tau = (tc - t0) / dur
+        on = (tau >= 0) & (tau < 1)
+        v[on] = top * np.sin(np.pi * tau[on]) ** 2  # one start, one stop
+        t0 += dur + rng.uniform(0.0, 10.0)
+    s_true = np.r_[0.0, np.cumsum(0.5 * (v[1:] + v[:-1]) * 0.1)]
+    t = np.arange(5.0, tc[-1] - 5.0, 1.0)
+    bias = np.zeros(len(t))
+    phi = math.exp(-1.0 / 60.0)
+    for i in range(1, len(t)):
+        bias[i] = phi * bias[i - 1] + rng.normal(0.0, 2.0 * math.sqrt(1 - phi * phi))
+    s = np.interp(t, tc, s_true) + bias + rng.normal(0.0, 1.0, len(t))
+    return t, s, can_odometer(tc + lag_s, v * 3.6)
+
+
+@pytest.mark.parametrize("lag_s", [0.0, 0.6, -0.4])
+def test_can_clock_offset_is_found_from_the_positions(lag_s):
+    from mapfeat.match.odometry import can_clock_offset
+
+    for seed in range(3):
+        t, s, odo = _stop_and_go(seed, lag_s)
+        got = can_clock_offset(odo, t, s, np.zeros(len(t), dtype=np.int64), 2.0)
+        assert got == pytest.approx(lag_s, abs=0.15)
+    # at one steady speed a lag is only a shift of the start: nothing to find
+    from mapfeat.match.odometry import can_odometer
+
+    tc = np.arange(0.0, 300.0, 0.1)
+    odo = can_odometer(tc + 0.5, np.full(len(tc), 36.0))
+    t = np.arange(5.0, 290.0)
+    s = 10.0 * t + np.random.default_rng(0).normal(0.0, 1.0, len(t))
+    assert can_clock_offset(odo, t, s, np.zeros(len(t), dtype=np.int64), 2.0) is None
+    # a lag beyond the range searched is not reported as its end
+    t, s, odo = _stop_and_go(0, 3.0)
+    assert can_clock_offset(odo, t, s, np.zeros(len(t), dtype=np.int64), 1.0) is None
+
+
+def test_simulated_drive_with_a_late_can_clock(tmp_path):
+    # the CAN stamped 0.8 s late (or 0.6 s early) against the GPS: read as it is, the
+    # odometer lags the car by v * 0.8 s and the along-route error nearly triples; the
+    # offset estimated from the positions restores it
+    from mapfeat.graph import build_graph
+    from mapfeat.io import read_can, read_gps
+    from mapfeat.match.simeval import score_simulated_drive
+    from mapfeat.simulate import SimConfig, simulate
+
+    simulate(tmp_path, SimConfig(minutes=4, drives=1, frames=False, seed=3))
+    graph = build_graph(tmp_path / "town.osm")
+    (drive,) = sorted(p.name for p in (tmp_path / "drives").iterdir())
+    df, _ = read_gps(tmp_path / "drives" / drive / "gps.csv")
+    can, _ = read_can(tmp_path / "drives" / drive / "can.csv")
+    err = {}
+    for lag in (0.0, 0.8, -0.6):
+        c = can.assign(ts=pd.to_datetime(can["ts"], utc=True) + pd.Timedelta(seconds=lag))
+        for est in (True, False):
+            res = Matcher(graph, MatchConfig(can_offset_max_s=2.0 if est else 0.0)).match(df, c)
+            sc = score_simulated_drive(graph, res, tmp_path, drive)
+            sc = sc[sc["true_edge"] >= 0]
+            err[lag, est] = float(sc["s_err_m"].abs().mean())
+            if est:
+                assert res.stats["can_clock_offset"] == pytest.approx(lag, abs=0.15)
+                assert sc["correct"].mean() >= 0.98
+            else:
+                assert "can_clock_offset" not in res.stats
+    for lag in (0.8, -0.6):
+        assert err[lag, True] < 0.6 * err[lag, False]
+        assert err[lag, True] < 1.15 * err[0.0, False]
+
+
 def _l_drive(seed, bias=(3.0, 0.0)):
     """An L of two one-way streets (east 300 m, then north 300 m) driven at 10 m/s from
     x = 20, 1 Hz fixes with a constant GPS bias and 0.7 m white noise; the CAN log at

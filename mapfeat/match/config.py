@@ -136,6 +136,10 @@ class MatchConfig:
         and the drift of its offset (rad/√s).
     steering_ratio, wheelbase_m
         Nominal vehicle for the steering's heading (the fit estimates the scale).
+    can_offset_max_s
+        The CAN clock's offset against the GPS's is estimated within ± this many
+        seconds (:func:`mapfeat.match.odometry.can_clock_offset`) and the dead
+        reckoning read at the shifted times (0: the clocks are taken as they are).
     window
         Number of HMM steps per batched shortest-path search (a tuning knob).
     """
@@ -181,6 +185,7 @@ class MatchConfig:
     yaw_drift_rad_per_s: float = 0.005
     steering_ratio: float = 15.0
     wheelbase_m: float = 2.7
+    can_offset_max_s: float = 2.0
     gps_white_sigma_m: float = 2.5
     gps_bias_sigma_m: float = 2.0
     gps_bias_tau_s: float = 60.0

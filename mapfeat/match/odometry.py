@@ -24,6 +24,9 @@ from scipy.ndimage import gaussian_filter1d
 __all__ = [
     "DeadReckoning",
     "dead_reckoning",
+    "CanOdometer",
+    "can_odometer",
+    "can_clock_offset",
     "can_times",
     "RouteGrid",
     "route_grid",
@@ -68,6 +71,80 @@ def _cumulative(t: np.ndarray, rate: np.ndarray, max_dt: float) -> tuple[np.ndar
     return val, gap
 
 
+@dataclass(frozen=True)
+class CanOdometer:
+    """The CAN bus's integrals on its own time axis, to be read at any fix times.
+
+    Attributes
+    ----------
+    t
+        CAN sample times (s, the matcher's time axis, increasing).
+    odo, gap
+        Distance driven (m) and the count of unknown steps up to each sample.
+    yaw, yaw_gap
+        Heading turned (rad, nominal vehicle) and its unknown steps; ``None`` without
+        steering.
+    """
+
+    t: np.ndarray
+    odo: np.ndarray
+    gap: np.ndarray
+    yaw: np.ndarray | None
+    yaw_gap: np.ndarray | None
+
+    def at(self, t_fix: np.ndarray) -> DeadReckoning:
+        """The dead reckoning at the fix times ``t_fix`` (s, on the CAN's clock)."""
+        t_fix = np.asarray(t_fix, dtype=np.float64)
+        yaw = yaw_gap = None
+        if self.yaw is not None:
+            yaw = np.interp(t_fix, self.t, self.yaw)
+            yaw_gap = _at(self.t, self.yaw_gap, t_fix)
+        return DeadReckoning(
+            np.interp(t_fix, self.t, self.odo), _at(self.t, self.gap, t_fix), yaw, yaw_gap
+        )
+
+
+def can_odometer(
+    can_t: np.ndarray,
+    can_speed_kmh: np.ndarray,
+    can_steering_deg: np.ndarray | None = None,
+    *,
+    steering_ratio: float = 15.0,
+    wheelbase_m: float = 2.7,
+    max_dt_s: float = 1.0,
+) -> CanOdometer | None:
+    """Integrate the CAN speed (and steering) at the CAN rate.
+
+    Parameters
+    ----------
+    can_t, can_speed_kmh, can_steering_deg
+        CAN samples (s on the matcher's time axis, any order; NaN: unreadable).
+    steering_ratio, wheelbase_m
+        Nominal vehicle: the fit estimates the true scale of the heading per stretch.
+    max_dt_s
+        A longer step between two samples is unknown (the CAN bus was silent).
+
+    Returns
+    -------
+    CanOdometer or None
+        ``None`` with fewer than two readable samples.
+    """
+    can_t = np.asarray(can_t, dtype=np.float64)
+    o = np.flatnonzero(np.isfinite(can_t))  # an unreadable time: not a sample
+    if len(o) < 2:
+        return None
+    o = o[np.argsort(can_t[o], kind="stable")]
+    t = can_t[o]
+    v = np.asarray(can_speed_kmh, dtype=np.float64)[o] / 3.6
+    v = np.where(v >= 0, v, np.nan)
+    odo, gap = _cumulative(t, v, max_dt_s)
+    yaw = ygap = None
+    if can_steering_deg is not None:
+        d = np.radians(np.asarray(can_steering_deg, dtype=np.float64)[o]) / steering_ratio
+        yaw, ygap = _cumulative(t, v * np.tan(d) / wheelbase_m, max_dt_s)
+    return CanOdometer(t, odo, gap, yaw, ygap)
+
+
 def dead_reckoning(
     t_fix: np.ndarray,
     can_t: np.ndarray | None = None,
@@ -101,28 +178,112 @@ def dead_reckoning(
         ``None`` when there is neither CAN nor a GPS speed.
     """
     t_fix = np.asarray(t_fix, dtype=np.float64)
-    o = np.zeros(0, dtype=np.int64)  # the CAN samples used, in time order
     if can_t is not None and can_speed_kmh is not None:
-        can_t = np.asarray(can_t, dtype=np.float64)
-        o = np.flatnonzero(np.isfinite(can_t))  # an unreadable time: not a sample
-        o = o[np.argsort(can_t[o], kind="stable")]
-    if len(o) > 1:
-        t = can_t[o]
-        v = np.asarray(can_speed_kmh, dtype=np.float64)[o] / 3.6
-        v = np.where(v >= 0, v, np.nan)
-        odo, gap = _cumulative(t, v, max_dt_s)
-        yaw = yaw_gap = None
-        if can_steering_deg is not None:
-            d = np.radians(np.asarray(can_steering_deg, dtype=np.float64)[o]) / steering_ratio
-            yaw, ygap = _cumulative(t, v * np.tan(d) / wheelbase_m, max_dt_s)
-            yaw_gap = _at(t, ygap, t_fix)
-            yaw = np.interp(t_fix, t, yaw)
-        return DeadReckoning(np.interp(t_fix, t, odo), _at(t, gap, t_fix), yaw, yaw_gap)
+        odometer = can_odometer(
+            can_t,
+            can_speed_kmh,
+            can_steering_deg,
+            steering_ratio=steering_ratio,
+            wheelbase_m=wheelbase_m,
+            max_dt_s=max_dt_s,
+        )
+        if odometer is not None:
+            return odometer.at(t_fix)
     if gps_speed_kmh is not None and np.isfinite(gps_speed_kmh).any():
         v = np.asarray(gps_speed_kmh, dtype=np.float64) / 3.6
         odo, gap = _cumulative(t_fix, np.where(v >= 0, v, np.nan), np.inf)
         return DeadReckoning(odo, gap, None, None)
     return None
+
+
+def can_clock_offset(
+    odometer: CanOdometer,
+    t: np.ndarray,
+    s: np.ndarray,
+    piece: np.ndarray,
+    max_offset_s: float,
+    step_s: float = 0.05,
+    window_s: float = 20.0,
+) -> float | None:
+    """The offset of the CAN clock against the GPS clock, from the fixes' along-route
+    positions.
+
+    Where the CAN stamps its samples ``δ`` seconds late, the odometer read at a fix's
+    time lags the car by ``v·δ``: the positions the GPS gives along the route, less the
+    odometer, grow with the speed. This finds the ``δ`` in ``±max_offset_s`` for which
+    the odometer read at ``t + δ`` fits the positions best (least squares, a grid of
+    ``step_s`` refined by a parabola). Each unbroken stretch of odometer and route has
+    its own scale, and each ``window_s`` of it its own level: the GPS bias, which drifts
+    over a minute, stays out of the estimate, while the lag, which follows the speed
+    over seconds, stays in. On simulated drives the estimate is within about 0.1 s.
+
+    Parameters
+    ----------
+    odometer
+        The CAN integrals.
+    t, s, piece
+        Fix times (s), along-route positions (m, a fit without the odometer) and the
+        stretch of route each lies on (positions of different stretches are not
+        comparable).
+    max_offset_s, step_s, window_s
+        Search range, grid step and the window of one level of the GPS bias (s).
+
+    Returns
+    -------
+    float or None
+        ``δ`` (s; read the CAN at ``t + δ``), or ``None`` where the data do not fix it:
+        too few fixes with the odometer known over the whole range, too little change
+        of speed, or the best fit at the end of the range.
+    """
+    t = np.asarray(t, dtype=np.float64)
+    # fixes with the odometer known, and unbroken, at every offset searched
+    g_lo = _at(odometer.t, odometer.gap, t - max_offset_s)
+    g_hi = _at(odometer.t, odometer.gap, t + max_offset_s)
+    ok = (g_lo == g_hi) & (g_lo % 2 == 0) & np.isfinite(s)
+    if ok.sum() < 30:
+        return None
+    _, grp = np.unique(
+        np.column_stack([np.asarray(piece)[ok], g_lo[ok]]), axis=0, return_inverse=True
+    )
+    grp = grp.ravel()
+    ng = int(grp.max()) + 1
+    tt, y = t[ok], np.asarray(s, dtype=np.float64)[ok]
+    # the lag shows only where the speed changes
+    v = (
+        np.interp(tt + step_s, odometer.t, odometer.odo)
+        - np.interp(tt - step_s, odometer.t, odometer.odo)
+    ) / (2 * step_s)
+    if (v > 1.0).sum() < 30 or float(np.std(v)) < 1.0:
+        return None
+    # each stretch's odometer scale, at no offset
+    n = np.bincount(grp, minlength=ng).astype(np.float64)
+    x = np.interp(tt, odometer.t, odometer.odo)
+    xc = x - (np.bincount(grp, x, ng) / n)[grp]
+    yc = y - (np.bincount(grp, y, ng) / n)[grp]
+    sxx = np.bincount(grp, xc * xc, ng)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        k = np.where(sxx > 1e-9, np.bincount(grp, xc * yc, ng) / sxx, 1.0)
+    k = np.clip(k, 0.8, 1.25)[grp]
+    # the GPS bias drifts over a minute: each window of window_s has its own level, so
+    # that only the lag's signature (it follows the speed, over seconds) is left
+    _, win = np.unique(np.column_stack([grp, np.floor(tt / window_s)]), axis=0, return_inverse=True)
+    win = win.ravel()
+    nw = int(win.max()) + 1
+    cnt = np.bincount(win, minlength=nw).astype(np.float64)
+    offs = np.arange(-max_offset_s, max_offset_s + 0.5 * step_s, step_s)
+    sse = np.empty(len(offs))
+    for j, d in enumerate(offs.tolist()):
+        r = y - k * np.interp(tt + d, odometer.t, odometer.odo)
+        r = r - (np.bincount(win, r, nw) / cnt)[win]
+        sse[j] = float(r @ r)
+    j = int(np.argmin(sse))
+    if j == 0 or j == len(offs) - 1:
+        return None
+    a, b, c = sse[j - 1], sse[j], sse[j + 1]
+    curv = a - 2 * b + c
+    if not curv > 0:
+        return None
+    return float(offs[j] + 0.5 * step_s * (a - c) / curv)
 
 
 def _at(t: np.ndarray, gap: np.ndarray, t_fix: np.ndarray) -> np.ndarray:

@@ -15,7 +15,14 @@ from scipy.optimize import isotonic_regression
 from mapfeat.errors import EmptyGraphError, InputError, MatchError
 from mapfeat.match.config import MATCHED_COLUMNS, MatchConfig, MatchResult
 from mapfeat.match.hmm import posteriors, viterbi
-from mapfeat.match.odometry import can_times, dead_reckoning, fit_along_route, route_grid
+from mapfeat.match.odometry import (
+    can_clock_offset,
+    can_odometer,
+    can_times,
+    dead_reckoning,
+    fit_along_route,
+    route_grid,
+)
 from mapfeat.match.routing import LineGraph
 from mapfeat.match.stops import stop_before_nodes, stop_nodes
 
@@ -134,15 +141,14 @@ class Matcher:
         _check_not_swapped(self._lonlat_box, lat[vidx], lon[vidx])
         # per valid (time-sorted) fix
         t_s = (ts_us[vidx] - (ts_us[vidx[0]] if m else 0)) / 1e6
-        dr = None
+        dr = odom = None
         if cfg.odometry and m > 1:
             t_origin = int(ts_us[vidx[0]])
             if can is not None and len(can):
                 lack = [c for c in ("ts", "speed_kmh") if c not in can.columns]
                 if lack:
                     raise InputError(f"can lacks column(s) {', '.join(lack)} (needs ts, speed_kmh)")
-                dr = dead_reckoning(
-                    t_s,
+                odom = can_odometer(
                     can_times(can, t_origin),
                     pd.to_numeric(can["speed_kmh"], errors="coerce").to_numpy(np.float64),
                     pd.to_numeric(can["steering_deg"], errors="coerce").to_numpy(np.float64)
@@ -151,6 +157,7 @@ class Matcher:
                     steering_ratio=cfg.steering_ratio,
                     wheelbase_m=cfg.wheelbase_m,
                 )
+                dr = odom.at(t_s) if odom is not None else None
             elif spd is not None:
                 dr = dead_reckoning(t_s, gps_speed_kmh=spd[vidx])
         x, y = self.graph.to_xy(lon[vidx], lat[vidx])
@@ -429,7 +436,7 @@ class Matcher:
                 if nk > 1
                 else np.zeros(0, dtype=bool)
             )
-            self._smooth_along_route(
+            offset = self._smooth_along_route(
                 np.flatnonzero(has),
                 kept,
                 ht,
@@ -445,7 +452,10 @@ class Matcher:
                 sigma,
                 (f_e, f_o, f_px, f_py, f_d),
                 dr,
+                odom,
             )
+            if offset is not None:
+                stats["can_clock_offset"] = offset
         else:
             if len(thinned):
                 # nearest candidate on the route between the kept neighbours, else stay
@@ -690,9 +700,11 @@ class Matcher:
         sigma,
         out,
         dr=None,
-    ) -> None:
+        odom=None,
+    ) -> float | None:
         """Place ``fixes`` (time order, kept and thinned) on the matched route by a
-        monotone fit (in place into ``out`` = ``(f_e, f_o, f_px, f_py, f_d)``).
+        monotone fit (in place into ``out`` = ``(f_e, f_o, f_px, f_py, f_d)``); return
+        the CAN clock's offset found (s), if any.
 
         Each fix is observed at its own nearest candidate on the route between its kept
         neighbours (widened by ``smooth_window_m``); a fix without one at the
@@ -769,13 +781,31 @@ class Matcher:
         q = self.config.smooth_accel_psd
         cfg = self.config
         grids: dict = {}
-        for i0, i1 in zip(cuts[:-1].tolist(), cuts[1:].tolist(), strict=True):
+        spans = [(i0, i1) for i0, i1 in zip(cuts[:-1].tolist(), cuts[1:].tolist(), strict=True)]
+        for i0, i1 in spans:
             if i1 - i0 > 1:
                 y_ = obs[i0:i1]
                 ti = t_s[fixes[i0:i1]]
                 if q > 0 and i1 - i0 > 3 and (np.diff(ti) > 0).all():
                     y_ = _whittaker(ti, y_, wgt[i0:i1] / (sigma * sigma), q)
                 fit[i0:i1] = isotonic_regression(y_, weights=wgt[i0:i1]).x
+        offset = None
+        if odom is not None and cfg.can_offset_max_s > 0:
+            # the CAN clock against the GPS's, from the fit without the odometer; the
+            # dead reckoning is then read at the shifted times
+            reliable = wgt >= 1.0
+            offset = can_clock_offset(
+                odom,
+                t_s[fixes[reliable]],
+                fit[reliable],
+                piece[reliable],
+                cfg.can_offset_max_s,
+            )
+            if offset is not None:
+                dr = odom.at(t_s + offset)
+        for i0, i1 in spans:
+            if i1 - i0 > 1:
+                ti = t_s[fixes[i0:i1]]
                 if dr is not None and i1 - i0 > 3 and (np.diff(ti) > 0).all():
                     sgi = int(sg[i0])
                     if sgi not in grids:
@@ -813,6 +843,7 @@ class Matcher:
         f_px[fixes] = px
         f_py[fixes] = py
         f_d[fixes] = np.hypot(x[fixes] - px, y[fixes] - py)
+        return offset
 
     def _assign_thinned(
         self, thinned, kept, seg, route_pos, routes, c_edge, c_dist, first
