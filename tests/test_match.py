@@ -1180,3 +1180,111 @@ def test_cli_single_trace_with_can(tmp_path, capsys):
     rc = main(["match", "--graph", str(gdir), "--store", str(tmp_path / "s"), "--can", "x.csv"])
     err = capsys.readouterr().err.strip().splitlines()
     assert rc == 2 and "--can" in err[-1]
+
+
+# ----------------------------------------------------------------- parked, GPS elsewhere
+def _parked_walk(seed, walk_m=150.0):
+    """A two-way street east (0..800 m) with a side street north at x = 400 (to y =
+    300). The car drives east at 10 m/s and parks at x = 400; the logger is carried up
+    the side street at 1.3 m/s, waits 5 min and comes back; the car drives on east.
+    1 Hz, 2 m GPS noise. Returns the graph, the fixes (x, y, m), the trace and the
+    masks of the walk's fixes and of the drive's (the rest stand)."""
+    g = make_graph(
+        [
+            (0, 0, 1, [(0, 0), (400, 0)], False),
+            (1, 1, 2, [(400, 0), (800, 0)], False),
+            (2, 1, 3, [(400, 0), (400, 300)], False),
+        ]
+    )
+    rng = np.random.default_rng(seed)
+    drive_in = np.column_stack([np.arange(20.0, 400.0, 10.0), np.zeros(38)])
+    stand = np.full((20, 2), [400.0, 0.0])
+    k = int(walk_m / 1.3)
+    up = np.column_stack([np.full(k, 406.0), np.linspace(0.0, walk_m, k)])  # on the kerb
+    wait = np.full((300, 2), [406.0, walk_m])
+    drive_out = np.column_stack([np.arange(410.0, 780.0, 10.0), np.zeros(37)])
+    parts = [drive_in, stand, up, wait, up[::-1], stand, drive_out]
+    xy = np.concatenate(parts) + rng.normal(0.0, 2.0, (sum(len(p) for p in parts), 2))
+    walk = np.zeros(len(xy), dtype=bool)
+    a = len(drive_in) + len(stand)
+    walk[a : a + 2 * k + 300] = True
+    drive = np.zeros(len(xy), dtype=bool)
+    drive[: len(drive_in)] = drive[-len(drive_out) :] = True
+    return g, xy, make_trace(xy[:, 0], xy[:, 1]), walk, drive
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_a_parked_car_is_not_driven_where_its_logger_walked(seed):
+    g, _, tr, walk, _ = _parked_walk(seed)
+    side = {edge_of(g, 1, 3), edge_of(g, 3, 1)}
+    res = Matcher(g).match(tr)
+    assert not side & set(res.route["edge_id"].tolist())
+    assert res.stats["parked"] >= 0.95 * walk.sum()
+    # the walk's fixes are placed at the stop, on the main street
+    m = res.matched[walk]
+    assert not side & set(m["edge_id"].dropna().astype(int).tolist())
+    e01, e12 = edge_of(g, 0, 1), edge_of(g, 1, 2)
+    e = m["edge_id"].to_numpy(dtype=np.int64)
+    assert set(e.tolist()) <= {e01, e12}
+    x = np.where(e == e01, 0.0, 400.0) + m["offset_m"].to_numpy()
+    assert np.abs(x - 400.0).max() < 10.0
+    # without the rule the route goes up the side street and back
+    off = Matcher(g, MatchConfig(excursion_min_s=0.0)).match(tr)
+    assert side <= set(off.route["edge_id"].tolist())
+    assert off.stats["parked"] == 0
+
+
+def test_excursions_are_only_round_trips_at_a_walk():
+    from mapfeat.match.trace import _excursions
+
+    rng = np.random.default_rng(4)
+
+    def found(x, y):
+        t = np.arange(len(x), dtype=float)
+        return _excursions(t, np.asarray(x, float), np.asarray(y, float), 60.0, 3.0, 50.0)
+
+    # out 150 m on foot and back: the walk's fixes, and none of the drives'
+    _, xy, _, walk, drive = _parked_walk(0)
+    got = found(xy[:, 0], xy[:, 1])
+    assert got[walk].mean() > 0.95 and not got[drive].any()
+    # a slow vehicle (2.5 m/s) round a 2.4 km loop back to where it began: not a walk
+    a = np.linspace(0.0, 2 * np.pi, 960)
+    assert not found(380.0 * np.cos(a) - 380.0, 380.0 * np.sin(a)).any()
+    # creeping forward in a jam (1 m/s for 3 min), never back: not a walk
+    x = np.r_[
+        np.arange(0.0, 300.0, 10.0), 300.0 + np.arange(180.0), 480.0 + np.arange(0, 300, 10.0)
+    ]
+    assert not found(x, rng.normal(0.0, 2.0, len(x))).any()
+    # a stop with GPS jitter only: nothing left out
+    x = np.r_[np.arange(0.0, 300.0, 10.0), np.full(300, 300.0), np.arange(310.0, 600.0, 10.0)]
+    assert not found(x + rng.normal(0.0, 3.0, len(x)), rng.normal(0.0, 3.0, len(x))).any()
+
+
+def test_a_car_found_where_it_stood_after_a_gap_keeps_its_edge():
+    # a two-way street; the car stops at x = 250 and the log pauses twice for 5 min
+    # (beyond max_gap_s): three segments, and the car stays on the same directed edge
+    # across both gaps (the middle segment is only standing fixes, either direction
+    # of the street fits them alone)
+    g = make_graph([(0, 0, 1, [(0, 0), (500, 0)], False)])
+    rng = np.random.default_rng(3)
+    x = np.r_[
+        np.arange(20.0, 250.0, 10.0),
+        np.full(10, 250.0),
+        np.full(10, 250.0),
+        np.full(10, 250.0),
+        np.arange(260.0, 480.0, 10.0),
+    ]
+    t = np.arange(len(x), dtype=float)
+    n0 = len(np.arange(20.0, 250.0, 10.0)) + 10
+    t[n0:] += 300.0
+    t[n0 + 10 :] += 300.0
+    tr = make_trace(x + rng.normal(0, 2.0, len(x)), rng.normal(0, 2.0, len(x)), t=t)
+    res = Matcher(g).match(tr)
+    assert res.matched["segment"].nunique() == 3
+    r = res.route
+    ends = [
+        (int(r[r.segment == s].edge_id.iloc[0]), int(r[r.segment == s].edge_id.iloc[-1]))
+        for s in range(3)
+    ]
+    east = edge_of(g, 0, 1)
+    assert all(e == east for pair in ends for e in pair)

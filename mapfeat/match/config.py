@@ -76,6 +76,20 @@ class MatchConfig:
         docs/match.md for the measurement).
     max_gap_s
         A time gap longer than this starts a new segment.
+    gap_still_factor
+        Where the kept fixes either side of such a gap lie within ``gap_still_factor``
+        × σ_z of each other (the car stood), the new segment starts where the last one
+        ended: the HMM runs on across the gap, so the car keeps its edge and direction
+        (0: every gap is a break of the HMM too).
+    excursion_min_s, excursion_speed_mps, excursion_radius_m
+        Parked, with the GPS elsewhere: a run of at least ``excursion_min_s`` seconds
+        slower than ``excursion_speed_mps`` (the median step speed over 11 steps, or
+        the displacement over 10 s; runs joined across fast blips of up to 10 s) that
+        ends within ``excursion_radius_m`` of where it began, with at least a tenth of
+        its fixes farther than that from the start and none farther than 10 × that, is
+        the car standing while the logger was carried away on foot (or the GPS
+        drifted): its inner fixes are left out of the HMM and placed at the stop (0
+        disables).
     breakage_distance_m
         Consecutive kept fixes farther apart than this start a new segment.
     thin_factor
@@ -164,6 +178,10 @@ class MatchConfig:
     outlier_fix_max_dt_s: float = 3.0
     spike_max_dt_s: float = 0.0
     max_gap_s: float = 180.0
+    gap_still_factor: float = 3.0
+    excursion_min_s: float = 60.0
+    excursion_speed_mps: float = 2.5
+    excursion_radius_m: float = 50.0
     breakage_distance_m: float = 2000.0
     thin_factor: float = 2.0
     thin_centroid: bool = False

@@ -7,6 +7,7 @@ import time
 
 import numpy as np
 import pandas as pd
+from numpy.lib.stride_tricks import sliding_window_view
 
 # at module level: scipy.optimize takes ~0.25 s to import, which the first trace
 # matched paid when this was imported inside the along-route fit
@@ -214,6 +215,23 @@ class Matcher:
             jumps = len(spk)
             if jumps:
                 with_c = np.delete(with_c, spk)
+        parked = 0
+        if cfg.excursion_min_s > 0 and len(with_c) > 4:
+            # the car parked and the GPS went on without it (carried away on foot, or
+            # drifting): those fixes say nothing about the route (docs/match.md, step 8)
+            f = np.flatnonzero(fin)
+            exc = np.zeros(m, dtype=bool)
+            exc[f] = _excursions(
+                t_s[f],
+                x[f],
+                y[f],
+                cfg.excursion_min_s,
+                cfg.excursion_speed_mps,
+                cfg.excursion_radius_m,
+            )
+            parked = int(exc.sum())
+            if parked:
+                with_c = with_c[~exc[with_c]]
         # a raw time gap (between any two consecutive valid fixes) follows this fix
         raw_gaps = np.zeros(m, dtype=np.int64)
         if m > 1:
@@ -264,6 +282,7 @@ class Matcher:
             "with_candidates": int(has.sum()),
             "kept": nk,
             "sigma_z": sigma,
+            "parked": parked,
         }
         if nk == 0:
             matched = _empty_matched(trace, n, ts_us)
@@ -335,7 +354,12 @@ class Matcher:
             )
             bound = bound + cfg.route_slack_m
             gap_fix = with_c[gap_after]  # fixes followed by a raw gap (kept by _thin)
-            forced = np.isin(kept[:-1], gap_fix) | (gc > cfg.breakage_distance_m)
+            # a gap after which the car is found where it stood starts a new segment
+            # too, but the HMM runs on across it, so that the car stands on the same
+            # edge, in the same direction, either side of the gap
+            timegap = np.isin(kept[:-1], gap_fix)
+            still_gap = timegap & (gc <= cfg.gap_still_factor * sigma)
+            forced = (timegap & ~still_gap) | (gc > cfg.breakage_distance_m)
             # by blocks of steps, so that memory stays bounded on long traces; the
             # transition scores are kept as float32 |route - gc| until beta is known
             ns = max(nk - 1, 0)
@@ -402,6 +426,8 @@ class Matcher:
         t2 = time.perf_counter()
         state, seg = viterbi(emit, trans)
         prob = posteriors(emit, trans, seg, state)
+        if len(state) > 1 and still_gap.any():
+            seg = seg + np.r_[0, np.cumsum(still_gap)]
         timing["viterbi_s"] = time.perf_counter() - t2
 
         t3 = time.perf_counter()
@@ -1078,6 +1104,53 @@ def _thin(cand_pts: np.ndarray, x, y, min_dist: float, gap_after: np.ndarray, st
         stop.append(False)
     k = np.asarray(keep, dtype=np.int64)
     return cand_pts[k], np.asarray(stop, dtype=bool)
+
+
+def _excursions(
+    t: np.ndarray, x: np.ndarray, y: np.ndarray, min_s: float, speed: float, radius: float
+) -> np.ndarray:
+    """Fixes (time order) recorded while the car stood parked and the GPS went
+    elsewhere (the logger carried away on foot, or drifting): inside a run of at least
+    ``min_s`` seconds at walking pace (``speed``: the median step speed over 11 steps,
+    or the displacement over 10 s) that ends within ``radius`` of where it began, with
+    at least a tenth of its fixes farther than ``radius`` from its start and none
+    farther than ten times that. A car does not go that far that slowly and come back
+    to where it stood. Returns a boolean mask; the run's first and last fix are not in
+    it (the car's stop and its leaving)."""
+    n = len(t)
+    out = np.zeros(n, dtype=bool)
+    if n < 12 or min_s <= 0:
+        return out
+    # walking or standing: the median step speed over 11 steps (a GPS jump is one or
+    # two fast steps), at each fix the larger of the steps either side; or, where the
+    # receiver reports white noise (which makes every step metres long), the
+    # displacement over 10 s
+    dt = np.diff(t)
+    v = np.where(dt > 0, np.hypot(np.diff(x), np.diff(y)) / np.maximum(dt, 1e-9), 0.0)
+    med = np.median(sliding_window_view(np.pad(v, 5, mode="edge"), 11), axis=1)
+    slow = np.maximum(np.r_[med[0], med], np.r_[med, med[-1]]) <= speed
+    lo = np.clip(np.searchsorted(t, t - 5.0, side="right") - 1, 0, n - 1)
+    hi = np.clip(np.searchsorted(t, t + 5.0, side="left"), 0, n - 1)
+    span = np.maximum(t[hi] - t[lo], 1e-9)
+    slow |= np.hypot(x[hi] - x[lo], y[hi] - y[lo]) <= speed * span
+    # runs of slow fixes, joined across fast blips of at most 10 s (a GPS re-acquiring)
+    edges = np.flatnonzero(np.diff(np.r_[False, slow, False].astype(np.int8)))
+    starts, ends = edges[::2], edges[1::2] - 1
+    if len(starts) > 1:
+        join = t[starts[1:]] - t[ends[:-1]] <= 10.0
+        starts = starts[np.r_[True, ~join]]
+        ends = ends[np.r_[~join, True]]
+    for a, b in zip(starts.tolist(), ends.tolist(), strict=True):
+        if b - a < 4 or t[b] - t[a] < min_s:
+            continue
+        sx, sy = np.median(x[a : a + 3]), np.median(y[a : a + 3])
+        ex, ey = np.median(x[b - 2 : b + 1]), np.median(y[b - 2 : b + 1])
+        if math.hypot(ex - sx, ey - sy) > radius:
+            continue
+        d = np.hypot(x[a : b + 1] - sx, y[a : b + 1] - sy)
+        if (d > radius).mean() >= 0.1 and d.max() <= 10.0 * radius:
+            out[a + 1 : b] = True
+    return out
 
 
 def _fix_spikes(t, x, y, min_dev: float, max_dt: float) -> np.ndarray:
