@@ -1234,6 +1234,29 @@ def test_a_parked_car_is_not_driven_where_its_logger_walked(seed):
     assert off.stats["parked"] == 0
 
 
+def test_the_can_says_whether_the_car_itself_went():
+    # the same fixes, with a CAN log: standing still through the walk, the walk is left
+    # out as without CAN; the wheels turning all the way (a slow round trip of the car
+    # itself, up the side street and back), the route keeps the side street
+    g, xy, tr, walk, drive = _parked_walk(0)
+    side = {edge_of(g, 1, 3), edge_of(g, 3, 1)}
+    t = np.arange(len(xy), dtype=float)
+    tc = np.arange(0.0, t[-1] + 0.01, 0.1)
+    still = np.interp(tc, t, np.where(drive, 36.0, 0.0))
+    # up and back at walking pace, the 5-minute wait at the top standing
+    w = np.flatnonzero(walk)
+    k = (len(w) - 300) // 2
+    pace = np.zeros(len(xy))
+    pace[w[:k]] = pace[w[-k:]] = 4.68
+    moving = np.interp(tc, t, np.where(drive, 36.0, pace))
+    standing = Matcher(g).match(tr, _can(tc, still))
+    assert standing.stats["parked"] >= 0.95 * walk.sum()
+    assert not side & set(standing.route["edge_id"].tolist())
+    went = Matcher(g).match(tr, _can(tc, moving))
+    assert went.stats["parked"] == 0
+    assert side <= set(went.route["edge_id"].tolist())
+
+
 def test_excursions_are_only_round_trips_at_a_walk():
     from mapfeat.match.trace import _excursions
 

@@ -221,6 +221,10 @@ class Matcher:
             # drifting): those fixes say nothing about the route (docs/match.md, step 8)
             f = np.flatnonzero(fin)
             exc = np.zeros(m, dtype=bool)
+            moved = None
+            if odom is not None:  # the wheels say whether the car moved
+                # (NaN outside the bus's span; a silent stretch counts nothing)
+                moved = np.where(dr.odo_gap % 2 == 0, dr.odo, np.nan)[f]
             exc[f] = _excursions(
                 t_s[f],
                 x[f],
@@ -228,6 +232,7 @@ class Matcher:
                 cfg.excursion_min_s,
                 cfg.excursion_speed_mps,
                 cfg.excursion_radius_m,
+                odo=moved,
             )
             parked = int(exc.sum())
             if parked:
@@ -1107,7 +1112,13 @@ def _thin(cand_pts: np.ndarray, x, y, min_dist: float, gap_after: np.ndarray, st
 
 
 def _excursions(
-    t: np.ndarray, x: np.ndarray, y: np.ndarray, min_s: float, speed: float, radius: float
+    t: np.ndarray,
+    x: np.ndarray,
+    y: np.ndarray,
+    min_s: float,
+    speed: float,
+    radius: float,
+    odo: np.ndarray | None = None,
 ) -> np.ndarray:
     """Fixes (time order) recorded while the car stood parked and the GPS went
     elsewhere (the logger carried away on foot, or drifting): inside a run of at least
@@ -1115,8 +1126,10 @@ def _excursions(
     or the displacement over 10 s) that ends within ``radius`` of where it began, with
     at least a tenth of its fixes farther than ``radius`` from its start and none
     farther than ten times that. A car does not go that far that slowly and come back
-    to where it stood. Returns a boolean mask; the run's first and last fix are not in
-    it (the car's stop and its leaving)."""
+    to where it stood. With the CAN odometer at the fixes (``odo``, m; NaN where
+    unknown), a run over which the wheels turned more than ``radius`` is not one: the
+    car itself went there (a slow round in a car park). Returns a boolean mask; the
+    run's first and last fix are not in it (the car's stop and its leaving)."""
     n = len(t)
     out = np.zeros(n, dtype=bool)
     if n < 12 or min_s <= 0:
@@ -1147,6 +1160,11 @@ def _excursions(
         ex, ey = np.median(x[b - 2 : b + 1]), np.median(y[b - 2 : b + 1])
         if math.hypot(ex - sx, ey - sy) > radius:
             continue
+        if odo is not None:
+            o = odo[a : b + 1]
+            ok = np.isfinite(o)
+            if ok.sum() > 1 and o[ok][-1] - o[ok][0] > radius:
+                continue
         d = np.hypot(x[a : b + 1] - sx, y[a : b + 1] - sy)
         if (d > radius).mean() >= 0.1 and d.max() <= 10.0 * radius:
             out[a + 1 : b] = True
