@@ -1029,13 +1029,10 @@ def test_can_clock_offset_is_found_from_the_positions(lag_s):
     assert can_clock_offset(odo, t, s, np.zeros(len(t), dtype=np.int64), 1.0) is None
 
 
-def test_simulated_drive_with_a_late_can_clock(tmp_path):
-    # the CAN stamped 0.8 s late (or 0.6 s early) against the GPS: read as it is, the
-    # odometer lags the car by v * 0.8 s and the along-route error nearly triples; the
-    # offset estimated from the positions restores it
+def _sim_drive_with_can(tmp_path):
+    """The simulator's 4-minute drive of seed 3: graph, drive id, GPS trace, CAN log."""
     from mapfeat.graph import build_graph
     from mapfeat.io import read_can, read_gps
-    from mapfeat.match.simeval import score_simulated_drive
     from mapfeat.simulate import SimConfig, simulate
 
     simulate(tmp_path, SimConfig(minutes=4, drives=1, frames=False, seed=3))
@@ -1043,6 +1040,16 @@ def test_simulated_drive_with_a_late_can_clock(tmp_path):
     (drive,) = sorted(p.name for p in (tmp_path / "drives").iterdir())
     df, _ = read_gps(tmp_path / "drives" / drive / "gps.csv")
     can, _ = read_can(tmp_path / "drives" / drive / "can.csv")
+    return graph, drive, df, can
+
+
+def test_simulated_drive_with_a_late_can_clock(tmp_path):
+    # the CAN stamped 0.8 s late (or 0.6 s early) against the GPS: read as it is, the
+    # odometer lags the car by v * 0.8 s and the along-route error nearly triples; the
+    # offset estimated from the positions restores it
+    from mapfeat.match.simeval import score_simulated_drive
+
+    graph, drive, df, can = _sim_drive_with_can(tmp_path)
     err = {}
     for lag in (0.0, 0.8, -0.6):
         c = can.assign(ts=pd.to_datetime(can["ts"], utc=True) + pd.Timedelta(seconds=lag))
@@ -1121,16 +1128,9 @@ def test_simulated_drive_with_can_is_placed_on_the_true_edge(tmp_path):
     # the simulator's CAN (wheel speed and steering, 10 Hz): dead reckoning takes the
     # 4-minute drive of seed 3 from 0.96 to 0.99 on the true edge (five 8-minute seeds:
     # 0.973 -> 0.991, docs/match.md)
-    from mapfeat.graph import build_graph
-    from mapfeat.io import read_can, read_gps
     from mapfeat.match.simeval import score_simulated_drive
-    from mapfeat.simulate import SimConfig, simulate
 
-    simulate(tmp_path, SimConfig(minutes=4, drives=1, frames=False, seed=3))
-    graph = build_graph(tmp_path / "town.osm")
-    (drive,) = sorted(p.name for p in (tmp_path / "drives").iterdir())
-    df, _ = read_gps(tmp_path / "drives" / drive / "gps.csv")
-    can, _ = read_can(tmp_path / "drives" / drive / "can.csv")
+    graph, drive, df, can = _sim_drive_with_can(tmp_path)
     m = Matcher(graph)
     known = {}
     for name, c in (("gps", None), ("can", can)):
