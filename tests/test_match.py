@@ -1311,3 +1311,31 @@ def test_a_car_found_where_it_stood_after_a_gap_keeps_its_edge():
     ]
     east = edge_of(g, 0, 1)
     assert all(e == east for pair in ends for e in pair)
+
+
+# ------------------------------------------------------- the GPS's own steps as odometer
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_a_dense_trace_without_can_carries_the_bias_across_a_turn(seed):
+    # the L of two one-way streets at 10 Hz, no CAN, no speed column; the GPS is 3 m
+    # north of the car throughout: across the east street, along the north one. The
+    # fit's own steps as the odometer carry the bias seen across the first street into
+    # the position along the second
+    g = make_graph([(0, 0, 1, [(0, 0), (300, 0)], True), (1, 1, 2, [(300, 0), (300, 300)], True)])
+    rng = np.random.default_rng(seed)
+    t = np.arange(0, 50.0, 0.1)
+    s = 20.0 + 10.0 * t
+    x = np.minimum(s, 300.0) + rng.normal(0, 1.0, len(t))
+    y = np.maximum(s - 300.0, 0.0) + 3.0 + rng.normal(0, 1.0, len(t))
+    tr = make_trace(x, y, t=t)
+    north = s > 330.0
+    err = {}
+    for v in (0.0, 0.5):
+        res = Matcher(g, MatchConfig(gps_odometer_max_dt_s=v, sigma_z=3.0)).match(tr)
+        err[v] = np.abs(_along(g, res.matched) - s)[north].mean()
+    assert err[0.0] > 2.5  # the bias, read as the car being ahead
+    assert err[0.5] < 1.5 and err[0.5] < 0.5 * err[0.0]
+    # at 1 Hz (median step 1 s) the rule is off by default: the same output as off
+    tr1 = make_trace(x[::10], y[::10], t=t[::10])
+    a = Matcher(g).match(tr1).matched
+    b = Matcher(g, MatchConfig(gps_odometer_max_dt_s=0.0)).match(tr1).matched
+    pd.testing.assert_frame_equal(a, b)

@@ -139,6 +139,13 @@ class MatchConfig:
     odometry_rel, odometry_abs_m, odometry_turn_m
         Odometer noise per step between fixes: relative (tyre radius), absolute (m),
         and m per radian turned (the car's path against the centre line at a turn).
+    gps_odometer_max_dt_s, gps_odometer_rel, gps_odometer_abs_m
+        A trace with neither CAN nor a GPS speed, sampled at least every
+        ``gps_odometer_max_dt_s`` (median), is placed by the same fit with its own
+        along-route steps (the monotone fit's) as the odometer, noise
+        ``gps_odometer_rel`` of the step plus ``gps_odometer_abs_m`` (0: off; 1 Hz
+        traces are off by default: a small gain there for half again the matching
+        time, see docs/match.md).
     corner_sigma_m
         The route's corners are rounded by a Gaussian of this sigma (m along the route)
         for the dead-reckoning fit: cars do not drive a polyline's corners.
@@ -199,6 +206,9 @@ class MatchConfig:
     odometry_abs_m: float = 0.2
     odometry_turn_m: float = 1.0
     corner_sigma_m: float = 5.0
+    gps_odometer_max_dt_s: float = 0.5
+    gps_odometer_rel: float = 0.05
+    gps_odometer_abs_m: float = 0.5
     yaw_sigma_rad: float = 0.1
     yaw_drift_rad_per_s: float = 0.005
     steering_ratio: float = 15.0

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 import time
+from dataclasses import replace
 
 import numpy as np
 import pandas as pd
@@ -17,6 +18,7 @@ from mapfeat.errors import EmptyGraphError, InputError, MatchError
 from mapfeat.match.config import MATCHED_COLUMNS, MatchConfig, MatchResult
 from mapfeat.match.hmm import posteriors, viterbi
 from mapfeat.match.odometry import (
+    DeadReckoning,
     can_clock_offset,
     can_odometer,
     can_times,
@@ -834,6 +836,22 @@ class Matcher:
             )
             if offset is not None:
                 dr = odom.at(t_s + offset)
+        fcfg = cfg
+        if (
+            dr is None
+            and cfg.odometry
+            and cfg.gps_odometer_max_dt_s > 0
+            and len(fixes) > 3
+            and float(np.median(np.diff(t_s[fixes]))) <= cfg.gps_odometer_max_dt_s
+        ):
+            # neither CAN nor a GPS speed: the fit's own steps along the route serve as
+            # the odometer. The GPS bias hardly changes between two fixes, so they are
+            # nearly free of it, and the fit below can carry the bias it sees across the
+            # road before a turn into the position along the road after it (step 12)
+            dr = _own_odometer(len(t_s), fixes, fit, piece)
+            fcfg = replace(
+                cfg, odometry_rel=cfg.gps_odometer_rel, odometry_abs_m=cfg.gps_odometer_abs_m
+            )
         for i0, i1 in spans:
             if i1 - i0 > 1:
                 ti = t_s[fixes[i0:i1]]
@@ -847,7 +865,7 @@ class Matcher:
                     fi = fixes[i0:i1]
                     fit[i0:i1] = isotonic_regression(
                         fit_along_route(
-                            fit[i0:i1], ti, x[fi], y[fi], wgt[i0:i1], dr, fi, grids[sgi], cfg
+                            fit[i0:i1], ti, x[fi], y[fi], wgt[i0:i1], dr, fi, grids[sgi], fcfg
                         ),
                         weights=wgt[i0:i1],
                     ).x
@@ -1109,6 +1127,17 @@ def _thin(cand_pts: np.ndarray, x, y, min_dist: float, gap_after: np.ndarray, st
         stop.append(False)
     k = np.asarray(keep, dtype=np.int64)
     return cand_pts[k], np.asarray(stop, dtype=bool)
+
+
+def _own_odometer(m: int, fixes: np.ndarray, fit: np.ndarray, piece: np.ndarray):
+    """A dead reckoning of ``m`` fixes whose odometer is the along-route fit ``fit`` of
+    ``fixes``: known between fixes of one piece of the fit, unknown across pieces and
+    at fixes outside ``fixes``."""
+    odo = np.zeros(m)
+    gap = 2 * np.arange(m, dtype=np.int64) + 1 + 2 * (int(piece.max()) + 1)
+    odo[fixes] = fit
+    gap[fixes] = 2 * np.asarray(piece, dtype=np.int64)
+    return DeadReckoning(odo, gap, None, None)
 
 
 def _excursions(
