@@ -1339,3 +1339,41 @@ def test_a_dense_trace_without_can_carries_the_bias_across_a_turn(seed):
     a = Matcher(g).match(tr1).matched
     b = Matcher(g, MatchConfig(gps_odometer_max_dt_s=0.0)).match(tr1).matched
     pd.testing.assert_frame_equal(a, b)
+
+
+def test_normal_equations_solve_the_weighted_least_squares_problem():
+    # the along-route fit sums its normal equations row pair by row pair: against the
+    # dense weighted least squares of the same rows, with a banded part (3 unknowns per
+    # fix, rows linking fix i and i + 1), two global unknowns and a row naming one
+    # column twice
+    from mapfeat.match.odometry import _Normal
+
+    rng = np.random.default_rng(5)
+    n, P = 40, 3
+    nl, ng = n * P, 2
+    f = np.arange(n) * P
+    fa, fb = f[:-1], f[1:]
+    eqs = _Normal(nl, ng, 2 * P - 1)
+    A, b, w = [], [], []
+
+    def add(cols_vals, rhs, wt, m):
+        eqs.add(cols_vals, rhs, wt, m)
+        rows = np.zeros((m, nl + ng))
+        for c, v in cols_vals:
+            np.add.at(rows, (np.arange(m), np.broadcast_to(c, (m,))), np.broadcast_to(v, (m,)))
+        A.append(rows)
+        b.append(np.broadcast_to(rhs, (m,)))
+        w.append(np.broadcast_to(wt, (m,)))
+
+    r = rng.normal
+    add([(f, r(size=n)), (f + 1, 1.0), (nl, r(size=n))], r(size=n), rng.uniform(0.5, 2, n), n)
+    add([(f, r(size=n)), (f + 2, 1.0), (nl, r(size=n))], r(size=n), 1.0, n)
+    add([(fb, 1.0), (fa, -1.0), (nl + 1, r(size=n - 1)), (fa + 2, r(size=n - 1))], r(), 3.0, n - 1)
+    add([(fb + 1, 1.0), (fa + 1, -0.9)], 0.0, 2.0, n - 1)
+    add([(fb + 2, 1.0), (fa + 2, -0.9), (fb + 2, 0.5)], 0.0, 2.0, n - 1)  # fb + 2 twice
+    add([(1, 1.0)], 0.3, 1.0, 1)
+    add([(nl + 1, 1.0)], 1.0, 400.0, 1)
+    add([(nl, 1.0), (nl + 1, 0.5)], 0.2, 9.0, 1)
+    A, b, w = np.vstack(A), np.concatenate(b), np.sqrt(np.concatenate(w))
+    want = np.linalg.lstsq(A * w[:, None], b * w, rcond=None)[0]
+    np.testing.assert_allclose(eqs.solve(), want, rtol=1e-9, atol=1e-9)

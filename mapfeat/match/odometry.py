@@ -17,7 +17,6 @@ from dataclasses import dataclass
 
 import numpy as np
 import pandas as pd
-from scipy import sparse
 from scipy.linalg import solveh_banded
 from scipy.ndimage import gaussian_filter1d
 
@@ -484,7 +483,7 @@ def _solve(s, t, zx, zy, w, dr, idx, grid, cfg, iters: int, kappa: float | None)
         dh = np.abs(dhs)
         lane_i = np.hypot(rx, ry)[:-1]
         wo = np.where(o_ok, 1.0 / (vo + (cfg.odometry_turn_m * dh) ** 2), 0.0)
-        eqs = _Equations()
+        eqs = _Normal(nl, nu - nl, 2 * P - 1)
         add = eqs.add
         # the fixes
         add([(f, tx), (f + 1, one), (iL, rx)], zx - px + tx * s, wg, n)
@@ -506,8 +505,7 @@ def _solve(s, t, zx, zy, w, dr, idx, grid, cfg, iters: int, kappa: float | None)
             same = y_ok & (np.diff(grid.reversal[np.searchsorted(grid.s, s)]) == 0)
             add([(fb + 3, 1.0), (fa + 3, -1.0)], 0.0, np.where(same, 1.0 / vq, 0.0), n - 1)
             add([(iY, 1.0)], kappa, 1.0 / 0.1**2, 1)
-        A, b, wts = eqs.matrix(nu)
-        sol = _solve_arrow(A, wts, b, nl, 2 * P - 1)
+        sol = eqs.solve()
         s_new = np.clip(sol[f], lo, hi)
         moved = float(np.max(np.abs(s_new - s)))
         s = s_new
@@ -516,46 +514,72 @@ def _solve(s, t, zx, zy, w, dr, idx, grid, cfg, iters: int, kappa: float | None)
     return s
 
 
-class _Equations:
-    """Rows of a weighted linear least-squares problem, added a block at a time."""
+class _Normal:
+    """The normal equations ``N x = g`` of a weighted linear least-squares problem,
+    summed a block of equations at a time: banded (half-bandwidth ``bw``) in the first
+    ``nl`` unknowns, dense in the ``ng`` others. The same sums as ``Aᵀ W A`` and
+    ``Aᵀ W b`` of the stacked rows, without building the sparse ``A``: each pair of a
+    row's terms adds ``w·v·v'`` to one cell, in half the time of building ``A`` and
+    its sparse products (docs/match.md, step 12)."""
 
-    def __init__(self) -> None:
-        self.rows, self.cols, self.vals, self.rhs, self.wts = [], [], [], [], []
-        self.n = 0
+    def __init__(self, nl: int, ng: int, bw: int) -> None:
+        self.nl, self.ng, self.bw = nl, ng, bw
+        self.band: list = []  # (flat index into the upper band, value)
+        self.cross: list = []  # (flat index into N[nl:, :nl], value)
+        self.rhs: list = []  # (local unknown, value)
+        self.Ngg = np.zeros((ng, ng))
+        self.gg = np.zeros(ng)
 
     def add(self, cols_vals, b, wt, m: int) -> None:
-        """``m`` equations ``sum(v * x[c]) = b`` of weight ``wt`` (each broadcast to m)."""
-        rows = self.n + np.arange(m)
+        """``m`` equations ``sum(v * x[c]) = b`` of weight ``wt`` (each broadcast to m);
+        a column is an array (one unknown of the band per row) or one unknown."""
+        nl, bw = self.nl, self.bw
+        wt = np.broadcast_to(wt, (m,))
+        wb = wt * b
+        terms = []
         for c, v in cols_vals:
-            self.rows.append(rows)
-            self.cols.append(np.broadcast_to(c, (m,)))
-            self.vals.append(np.broadcast_to(v, (m,)))
-        self.rhs.append(np.broadcast_to(b, (m,)))
-        self.wts.append(np.broadcast_to(wt, (m,)))
-        self.n += m
+            local = np.ndim(c) > 0 or c < nl
+            c = np.broadcast_to(c, (m,)) if local else int(c) - nl
+            terms.append((c, np.broadcast_to(v, (m,)), local))
+        for k, (ck, vk, lk) in enumerate(terms):
+            wv = wt * vk
+            if lk:
+                self.rhs.append((ck, wv * b))
+            else:
+                self.gg[ck] += float((vk * wb).sum())
+            for j in range(k, len(terms)):
+                cl, vl, ll = terms[j]
+                q = wv * vl
+                if lk and ll:
+                    if j > k:  # two terms: their cross term, twice on one cell
+                        q = np.where(ck == cl, 2.0 * q, q)
+                    r, c = np.minimum(ck, cl), np.maximum(ck, cl)
+                    self.band.append(((bw + r - c) * nl + c, q))
+                elif lk or ll:
+                    g, c = (cl, ck) if lk else (ck, cl)
+                    self.cross.append((g * nl + c, q))
+                else:
+                    v = float(q.sum())
+                    if j == k:
+                        self.Ngg[ck, ck] += v
+                    else:
+                        self.Ngg[ck, cl] += v
+                        self.Ngg[cl, ck] += v
 
-    def matrix(self, nu: int):
-        """``(A, b, w)``: the system as a CSR matrix, right-hand side and weights."""
-        data = np.concatenate(self.vals)
-        ij = (np.concatenate(self.rows), np.concatenate(self.cols))
-        A = sparse.csr_matrix((data, ij), shape=(self.n, nu))
-        return A, np.concatenate(self.rhs), np.concatenate(self.wts)
+    def solve(self) -> np.ndarray:
+        """The least-squares solution: banded Cholesky for the first ``nl`` unknowns,
+        a Schur complement for the few others."""
+        nl, ng, bw = self.nl, self.ng, self.bw
 
+        def total(parts, size):
+            idx = np.concatenate([p[0] for p in parts])
+            val = np.concatenate([p[1] for p in parts])
+            return np.bincount(idx, weights=val, minlength=size)
 
-def _solve_arrow(A, wts: np.ndarray, b: np.ndarray, nl: int, bw: int) -> np.ndarray:
-    """Weighted least squares ``min |W^½ (A x - b)|`` whose normal matrix is banded
-    (half-bandwidth ``bw``) in its first ``nl`` unknowns and dense in the rest: banded
-    Cholesky for the first, a Schur complement for the few others."""
-    AtW = A.T.multiply(wts).tocsr()
-    N = (AtW @ A).tocoo()
-    g = AtW @ b
-    ll = (N.row < nl) & (N.col < nl) & (N.col >= N.row)
-    ab = np.zeros((bw + 1, nl))
-    ab[bw + N.row[ll] - N.col[ll], N.col[ll]] = N.data[ll]
-    Nd = N.tocsr()
-    Ngl = Nd[nl:, :nl].toarray()
-    Ngg = Nd[nl:, nl:].toarray()
-    X = solveh_banded(ab, np.column_stack([g[:nl], Ngl.T]), check_finite=False)
-    S = Ngg - Ngl @ X[:, 1:]
-    xg = np.linalg.solve(S, g[nl:] - Ngl @ X[:, 0])
-    return np.concatenate([X[:, 0] - X[:, 1:] @ xg, xg])
+        ab = total(self.band, (bw + 1) * nl).reshape(bw + 1, nl)
+        Ngl = total(self.cross, ng * nl).reshape(ng, nl)
+        gl = total(self.rhs, nl)
+        X = solveh_banded(ab, np.column_stack([gl, Ngl.T]), check_finite=False)
+        S = self.Ngg - Ngl @ X[:, 1:]
+        xg = np.linalg.solve(S, self.gg - Ngl @ X[:, 0])
+        return np.concatenate([X[:, 0] - X[:, 1:] @ xg, xg])
