@@ -145,6 +145,7 @@ def bench_simulated(
     for hz in hz_list:
         scores = []
         per_seed = {}
+        cpu = 0.0  # matching only (no simulating, no scoring)
         for seed in seeds:
             with tempfile.TemporaryDirectory() as tmp:
                 cfg = SimConfig(minutes=minutes, drives=3, frames=False, seed=seed, gps_hz=hz)
@@ -158,7 +159,9 @@ def bench_simulated(
                     if c is not None and can_lag_s:
                         lag = pd.Timedelta(seconds=can_lag_s)
                         c = c.assign(ts=pd.to_datetime(c["ts"], utc=True) + lag)
+                    c0 = time.process_time()
                     res = m.match(df, c)
+                    cpu += time.process_time() - c0
                     sc_d = score_simulated_drive(g, res, tmp, d)
                     sc_d["floor"] = projection_floor(g, tmp, d)
                     seed_scores.append(sc_d)
@@ -173,6 +176,7 @@ def bench_simulated(
         miss = ~known["correct"]
         out[f"{hz:g}Hz"] = {
             "fixes": len(sc),
+            "fixes_per_cpu_s": len(sc) / cpu if cpu > 0 else float("nan"),
             "seeds": list(seeds),
             "on_true_edge_per_seed": per_seed,
             "on_true_edge": float(known["correct"].mean()),
@@ -469,7 +473,8 @@ def _markdown(res, periods) -> str:
                 f"the route; the fixes' own projection onto the true route: "
                 f"{v['projection_floor']:.4f}; mean along-route error "
                 f"{v.get('along_route_error_m', float('nan')):.2f} m; prob ≥ 0.9 on {v['prob_ge_0.9_share']:.1%} of "
-                f"fixes, of which {v['prob_ge_0.9_correct']:.1%} on the true edge"
+                f"fixes, of which {v['prob_ge_0.9_correct']:.1%} on the true edge; "
+                f"{v.get('fixes_per_cpu_s', float('nan')):,.0f} fixes matched per CPU-second"
             )
             if "on_true_edge_per_seed" in v:
                 lines.append(
