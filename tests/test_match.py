@@ -1143,6 +1143,29 @@ def test_simulated_drive_with_can_is_placed_on_the_true_edge(tmp_path):
     assert sure["correct"].mean() >= 0.9
 
 
+@pytest.mark.slow
+def test_a_10_hz_drive_with_can_trusts_the_odometer_per_second(tmp_path):
+    # an integrated wheel speed drifts as a random walk in time, so a 0.1-s step carries
+    # a tenth of a 1-s step's variance. Charged per step instead (the earlier model), a
+    # 10 Hz odometer counts as sqrt(10) times noisier than it is and the GPS bias leaks
+    # into the placement: on this drive 0.975 on the true edge and 0.84 m along the route
+    # (0.983 and 0.70 m with the odometer's noise per second)
+    from mapfeat.graph import build_graph
+    from mapfeat.io import read_can, read_gps
+    from mapfeat.match.simeval import score_simulated_drive
+    from mapfeat.simulate import SimConfig, simulate
+
+    simulate(tmp_path, SimConfig(minutes=4, drives=1, frames=False, seed=3, gps_hz=10.0))
+    graph = build_graph(tmp_path / "town.osm")
+    (drive,) = sorted(p.name for p in (tmp_path / "drives").iterdir())
+    df, _ = read_gps(tmp_path / "drives" / drive / "gps.csv")
+    can, _ = read_can(tmp_path / "drives" / drive / "can.csv")
+    sc = score_simulated_drive(graph, Matcher(graph).match(df, can), tmp_path, drive)
+    sc = sc[sc["true_edge"] >= 0]
+    assert sc["correct"].mean() >= 0.98
+    assert sc["s_err_m"].abs().mean() < 0.77
+
+
 def test_match_store_reads_the_drives_can(tmp_path):
     from mapfeat.match import match_store
     from mapfeat.store import Store

@@ -137,14 +137,15 @@ class MatchConfig:
         wheel speed as an odometer, the steering as the heading turned, the GPS bias as
         a 2-D Gauss-Markov process. Off: the monotone fit alone.
     odometry_rel, odometry_abs_m, odometry_turn_m
-        Odometer noise per step between fixes: relative (tyre radius), absolute (m),
-        and m per radian turned (the car's path against the centre line at a turn).
+        Odometer noise between two fixes: relative (tyre radius), absolute (m per √s:
+        a random walk in time, so 0.2 m over a 1-s step, 0.063 m over a 0.1-s one), and
+        m per radian turned (the car's path against the centre line at a turn).
     gps_odometer_max_dt_s, gps_odometer_rel, gps_odometer_abs_m
         A trace with neither CAN nor a GPS speed, sampled at least every
         ``gps_odometer_max_dt_s`` (median), is placed by the same fit with its own
         along-route steps (the monotone fit's) as the odometer, noise
-        ``gps_odometer_rel`` of the step plus ``gps_odometer_abs_m`` (0: off; 1 Hz
-        traces are off by default: a small gain there for half again the matching
+        ``gps_odometer_rel`` of the step plus ``gps_odometer_abs_m`` per step (0: off; 1 Hz
+        traces are off by default: a small gain there for a third more matching
         time, see docs/match.md).
     corner_sigma_m
         The route's corners are rounded by a Gaussian of this sigma (m along the route)

@@ -49,12 +49,17 @@ class DeadReckoning:
         ratio and wheelbase, float64[m]; ``None`` without steering.
     yaw_gap
         As ``odo_gap``, for ``yaw``.
+    per_step
+        The odometer's absolute noise is per step between fixes (the trace's own
+        along-route steps, whose errors are the fixes'), not a random walk in time (a
+        wheel speed integrated).
     """
 
     odo: np.ndarray
     odo_gap: np.ndarray
     yaw: np.ndarray | None
     yaw_gap: np.ndarray | None
+    per_step: bool = False
 
 
 def _cumulative(t: np.ndarray, rate: np.ndarray, max_dt: float) -> tuple[np.ndarray, np.ndarray]:
@@ -466,7 +471,11 @@ def _solve(s, t, zx, zy, w, dr, idx, grid, cfg, iters: int, kappa: float | None)
     wb = 1.0 / (cfg.gps_bias_sigma_m**2 * np.maximum(1.0 - phi * phi, 1e-9))
     o_ok = np.diff(dr.odo_gap[idx]) == 0
     dodo = np.where(o_ok, np.diff(dr.odo[idx]), 0.0)
-    vo = (cfg.odometry_rel * dodo) ** 2 + cfg.odometry_abs_m**2
+    # an integrated wheel speed drifts as a random walk in time: its absolute variance
+    # grows with the step's duration (per second at 1 Hz, a tenth of it per 10 Hz step)
+    vo = (cfg.odometry_rel * dodo) ** 2 + cfg.odometry_abs_m**2 * (
+        1.0 if dr.per_step else np.diff(t)
+    )
     wg = w / cfg.gps_white_sigma_m**2
     if use_yaw:
         yaw = dr.yaw[idx]

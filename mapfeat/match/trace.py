@@ -1137,7 +1137,7 @@ def _own_odometer(m: int, fixes: np.ndarray, fit: np.ndarray, piece: np.ndarray)
     gap = 2 * np.arange(m, dtype=np.int64) + 1 + 2 * (int(piece.max()) + 1)
     odo[fixes] = fit
     gap[fixes] = 2 * np.asarray(piece, dtype=np.int64)
-    return DeadReckoning(odo, gap, None, None)
+    return DeadReckoning(odo, gap, None, None, per_step=True)
 
 
 def _excursions(
