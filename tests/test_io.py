@@ -194,6 +194,30 @@ def test_gpx_1_0_speed_converted(tmp_path):
     assert df["speed_kmh"].tolist() == pytest.approx([18.0, 36.0])
 
 
+def test_gpx_1_1_speed_and_course_from_extensions(tmp_path):
+    # GPX 1.1 has no speed or course: Garmin's TrackPointExtension v2 and OsmAnd write
+    # them in <extensions> (m/s, degrees); the matcher's dead reckoning uses the speed
+    path = tmp_path / "t.gpx"
+    path.write_text(
+        '<gpx version="1.1" xmlns="http://www.topografix.com/GPX/1/1" '
+        'xmlns:gpxtpx="http://www.garmin.com/xmlschemas/TrackPointExtension/v2" '
+        'xmlns:osmand="https://osmand.net"><trk><trkseg>'
+        '<trkpt lat="1" lon="2"><time>2020-01-01T00:00:00Z</time><extensions>'
+        "<gpxtpx:TrackPointExtension><gpxtpx:speed>6.86</gpxtpx:speed>"
+        "<gpxtpx:course>271.06</gpxtpx:course></gpxtpx:TrackPointExtension>"
+        "</extensions></trkpt>"
+        '<trkpt lat="1.001" lon="2"><time>2020-01-01T00:00:01Z</time><extensions>'
+        "<osmand:speed>5</osmand:speed></extensions></trkpt>"
+        '<trkpt lat="1.002" lon="2"><time>2020-01-01T00:00:02Z</time></trkpt>'
+        "</trkseg></trk></gpx>"
+    )
+    df, _ = read_gps(path)
+    assert df["speed_kmh"].iloc[:2].tolist() == pytest.approx([6.86 * 3.6, 18.0])
+    assert np.isnan(df["speed_kmh"].iloc[2])
+    assert df["heading_deg"].iloc[0] == pytest.approx(271.06)
+    assert np.isnan(df["heading_deg"].iloc[1:]).all()
+
+
 def test_can_ranges(tmp_path):
     path = tmp_path / "can.csv"
     path.write_text(

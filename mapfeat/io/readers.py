@@ -166,7 +166,7 @@ def _read_gpx(path: Path) -> ReadResult:
             if name == "trkpt":
                 lat.append(el.get("lat"))
                 lon.append(el.get("lon"))
-                t = s = c = None
+                t = s = c = es = ec = None
                 for child in el:
                     cname = _local(child.tag)
                     if cname == "time":
@@ -175,6 +175,20 @@ def _read_gpx(path: Path) -> ReadResult:
                         s = child.text
                     elif cname == "course":  # GPX 1.0, degrees
                         c = child.text
+                    elif cname == "extensions":
+                        # GPX 1.1 has neither: receivers put them in extensions, in the
+                        # same units (Garmin's TrackPointExtension v2 gpxtpx:speed and
+                        # gpxtpx:course, OsmAnd's speed); a GPX 1.0 element comes first
+                        for sub in child.iter():
+                            sname = _local(sub.tag)
+                            if sname == "speed" and es is None:
+                                es = sub.text
+                            elif sname == "course" and ec is None:
+                                ec = sub.text
+                if s is None:
+                    s = es
+                if c is None:
+                    c = ec
                 times.append(t)
                 speed.append(s)
                 course.append(c)
