@@ -611,7 +611,7 @@ def test_simulated_drive_accuracy_and_calibration(tmp_path):
     known = sc[sc["true_edge"] >= 0]
     assert len(known) > 0.95 * len(sc)
     # strict (edge at the true along-route position); the remaining misses are within a
-    # few metres of a node, below the GPS noise (docs/match.md, "Simulated drives")
+    # few metres of a node, below the GPS noise (docs/match-measurements.md, "Simulated drives")
     # (this 4-minute drive: 0.92 strict, 0.96 within 3 m; it starts on a two-way road
     # in the direction the first fixes cannot tell, and stops at a junction)
     assert known["correct"].mean() >= 0.90

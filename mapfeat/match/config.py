@@ -73,7 +73,7 @@ class MatchConfig:
         A kept fix whose legs to both neighbouring steps exceed 4σ_z and point the same
         way (within 45°), with the neighbours at most this many seconds apart, is a GPS
         spike: left out of the HMM like an outlier (0, the default, disables; see
-        docs/match.md for the measurement).
+        docs/match-measurements.md for the measurement).
     max_gap_s
         A time gap longer than this starts a new segment.
     gap_still_factor

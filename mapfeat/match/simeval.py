@@ -7,7 +7,7 @@ distance ``s_m`` of the car on the raw centre line through those nodes
 ``s`` holds the fix's true ``s`` (the route's first and last edges are partly driven).
 The matched position is placed on the same axis (the matched edge's span nearest the
 true ``s`` plus its ``offset_m``), which gives an along-route error in metres. See
-``docs/match.md`` ("Simulated drives") for why a node tolerance is reported beside the
+``docs/match-measurements.md`` ("Simulated drives") for why a node tolerance is reported beside the
 strict figure.
 """
 
