@@ -543,13 +543,18 @@ class _Normal:
         """``m`` equations ``sum(v * x[c]) = b`` of weight ``wt`` (each broadcast to m);
         a column is an array (one unknown of the band per row) or one unknown."""
         nl, bw = self.nl, self.bw
-        wt = np.broadcast_to(wt, (m,))
+        # the weights as an m-vector carry every product below to m rows (a value may
+        # stay a scalar: no broadcast views to build)
+        wt = wt if np.ndim(wt) else np.full(m, float(wt))
         wb = wt * b
         terms = []
         for c, v in cols_vals:
             local = np.ndim(c) > 0 or c < nl
-            c = np.broadcast_to(c, (m,)) if local else int(c) - nl
-            terms.append((c, np.broadcast_to(v, (m,)), local))
+            if local:
+                c = c if np.ndim(c) else np.full(m, c)
+            else:
+                c = int(c) - nl
+            terms.append((c, v, local))
         for k, (ck, vk, lk) in enumerate(terms):
             wv = wt * vk
             if lk:
