@@ -196,6 +196,9 @@ def bench_simulated(
             "prob_ge_0.9_share": float((mk["prob"] >= 0.9).mean()),
             "prob_ge_0.9_correct": float(mk["correct"][mk["prob"] >= 0.9].mean()),
             "reliability": reliability(mk["prob"], mk["correct"]).to_dict("records"),
+            # the Brier score of prob, and of the constant forecast (the hit rate)
+            "brier": float(((mk["prob"] - mk["correct"]) ** 2).mean()),
+            "brier_constant": float(mk["correct"].mean() * (1 - mk["correct"].mean())),
         }
         print(
             f"  simulated {hz:g} Hz{' with CAN' if can else ''}: on true edge {out[f'{hz:g}Hz']['on_true_edge']:.4f}"
@@ -473,7 +476,9 @@ def _markdown(res, periods) -> str:
                 f"the route; the fixes' own projection onto the true route: "
                 f"{v['projection_floor']:.4f}; mean along-route error "
                 f"{v.get('along_route_error_m', float('nan')):.2f} m; prob ≥ 0.9 on {v['prob_ge_0.9_share']:.1%} of "
-                f"fixes, of which {v['prob_ge_0.9_correct']:.1%} on the true edge; "
+                f"fixes, of which {v['prob_ge_0.9_correct']:.1%} on the true edge; Brier score "
+                f"{v.get('brier', float('nan')):.4f} (the hit rate as a constant forecast: "
+                f"{v.get('brier_constant', float('nan')):.4f}); "
                 f"{v.get('fixes_per_cpu_s', float('nan')):,.0f} fixes matched per CPU-second"
             )
             if "on_true_edge_per_seed" in v:

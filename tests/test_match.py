@@ -14,7 +14,7 @@ import shapely
 from mapfeat.errors import ConfigError, EmptyGraphError, InputError
 from mapfeat.graph import RoadGraph
 from mapfeat.match import MatchConfig, Matcher, match_trace
-from mapfeat.match.hmm import posteriors, viterbi
+from mapfeat.match.hmm import posterior_matrix, posteriors, viterbi
 from mapfeat.match.stops import stop_before_nodes
 
 LON0, LAT0 = 8.5, 47.4
@@ -121,6 +121,7 @@ def test_viterbi_matches_brute_force(hmm_loops):
         marg[np.arange(n), path] += np.exp(s)
     marg /= marg.sum(axis=1, keepdims=True)
     np.testing.assert_allclose(post, marg[np.arange(n), state], rtol=1e-9)
+    np.testing.assert_allclose(posterior_matrix(emit, trans, seg), marg, rtol=1e-9)
 
 
 def test_posteriors_survive_underflow_of_the_scaled_messages(hmm_loops):
@@ -619,6 +620,27 @@ def test_simulated_drive_accuracy_and_calibration(tmp_path):
     assert (known["correct"] | (known["node_dist_m"] <= 10)).mean() >= 0.995
     sure = known[known["matched"] & (known["prob"] >= 0.9)]
     assert len(sure) > 0.5 * len(known) and sure["correct"].mean() >= 0.9
+
+
+def test_prob_is_low_only_where_the_fix_may_be_across_a_node():
+    # one eastbound road cut by a node at x = 500: no other road, so the route is
+    # certain, and a fix may be on the wrong edge only by its placement along the road
+    g = make_graph([(0, 0, 1, [(0, 0), (500, 0)], True), (1, 1, 2, [(500, 0), (1000, 0)], True)])
+    rng = np.random.default_rng(5)
+    x = np.arange(100, 900, 5.0)
+    tr = make_trace(x + rng.normal(0, 3.0, len(x)), rng.normal(0, 3.0, len(x)))
+    res = match_trace(g, tr)
+    m = res.matched
+    east = (m["edge_id"] == edge_of(g, 1, 2)).to_numpy()
+    west_len = g.edge_length[g.edge_index([edge_of(g, 0, 1)])[0]]
+    s = m["offset_m"].to_numpy() + np.where(east, west_len, 0.0) - west_len  # from the node
+    p = m["prob"].to_numpy()
+    far = np.abs(s) > 4 * res.stats["sigma_z"]
+    assert far.sum() > 100 and (p[far] > 0.99).all()
+    # it falls towards the node on either side, to about a half at the node
+    assert (np.diff(p[~east & ~far]) <= 1e-12).all() and (np.diff(p[east & ~far]) >= -1e-12).all()
+    nearest = np.argmin(np.abs(s))
+    assert abs(s[nearest]) < 3.0 and 0.4 < p[nearest] < 0.85
 
 
 def test_isolated_outlier_does_not_break_the_segment():
@@ -1141,6 +1163,15 @@ def test_simulated_drive_with_can_is_placed_on_the_true_edge(tmp_path):
     assert known["can"]["s_err_m"].abs().mean() < 0.6 * known["gps"]["s_err_m"].abs().mean()
     sure = known["can"][known["can"]["matched"] & (known["can"]["prob"] >= 0.9)]
     assert sure["correct"].mean() >= 0.9
+    # prob says more than the drive's hit rate alone: its Brier score beats the
+    # constant forecast's. The HMM posterior of the chosen candidate did not (0.042
+    # against 0.036 from the GPS alone, 0.026 against 0.012 with CAN): near a node it
+    # splits between the two edges of one road, whichever the placement chose
+    for k in known.values():
+        k = k[k["matched"]]
+        hit = k["correct"].to_numpy(dtype=float)
+        brier = float(np.mean((k["prob"].to_numpy() - hit) ** 2))
+        assert brier < hit.mean() * (1 - hit.mean()), (brier, hit.mean())
 
 
 @pytest.mark.slow

@@ -162,6 +162,13 @@ class MatchConfig:
         The CAN clock's offset against the GPS's is estimated within ± this many
         seconds (:func:`mapfeat.match.odometry.can_clock_offset`) and the dead
         reckoning read at the shifted times (0: the clocks are taken as they are).
+    along_sigma_gps, along_sigma_own_odometer, along_sigma_dead_reckoning
+        The error of a fix's placement along the route, as a fraction of σ_z, for the
+        confidence ``prob``: placed from the GPS alone, by the fit with the trace's own
+        odometer, and by dead reckoning from a CAN log or the GPS's speed. ``prob`` is
+        the posterior that the route is right at the fix times the probability that a
+        Gaussian error of this size along the route keeps the fix between its edge's
+        ends (calibrated on simulated drives: docs/match.md, step 9).
     window
         Number of HMM steps per batched shortest-path search (a tuning knob).
     """
@@ -218,6 +225,9 @@ class MatchConfig:
     gps_white_sigma_m: float = 2.5
     gps_bias_sigma_m: float = 2.0
     gps_bias_tau_s: float = 60.0
+    along_sigma_gps: float = 0.7
+    along_sigma_own_odometer: float = 0.4
+    along_sigma_dead_reckoning: float = 0.27
     window: int = 48
 
     def __post_init__(self) -> None:

@@ -12,7 +12,7 @@ import numpy as np
 
 from mapfeat.match import _kernels
 
-__all__ = ["viterbi", "posteriors"]
+__all__ = ["viterbi", "posteriors", "posterior_matrix"]
 
 
 def viterbi(emit: np.ndarray, trans: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -82,11 +82,6 @@ def posteriors(
 ) -> np.ndarray:
     """Forward–backward posterior probability of the chosen state at each step.
 
-    Runs in scaled linear space (each step's scores shifted by their maximum before
-    exponentiation, the next step's emission folded into each transition, each message
-    renormalised), falling back to log space on a step whose scaled message underflows,
-    or whose forward and backward messages have no overlap left.
-
     Parameters
     ----------
     emit, trans
@@ -101,9 +96,33 @@ def posteriors(
     numpy.ndarray
         float64 ``(n,)`` posterior of ``state`` at each step, in [0, 1].
     """
+    post = posterior_matrix(emit, trans, segment)
+    return post[np.arange(len(post)), np.asarray(state, dtype=np.int64)]
+
+
+def posterior_matrix(emit: np.ndarray, trans: np.ndarray, segment: np.ndarray) -> np.ndarray:
+    """Forward–backward posterior probability of every state at each step.
+
+    Runs in scaled linear space (each step's scores shifted by their maximum before
+    exponentiation, the next step's emission folded into each transition, each message
+    renormalised), falling back to log space on a step whose scaled message underflows,
+    or whose forward and backward messages have no overlap left.
+
+    Parameters
+    ----------
+    emit, trans
+        As for :func:`viterbi`.
+    segment
+        Segment number per step, from :func:`viterbi`; messages do not cross breaks.
+
+    Returns
+    -------
+    numpy.ndarray
+        float64 ``(n, K)``: each row sums to 1 over the step's states (0 on padding).
+    """
     n, k = emit.shape
     if n == 0:
-        return np.zeros(0)
+        return np.zeros((0, k))
     em = np.exp(emit - emit.max(axis=1, keepdims=True))
     if n > 1:
         tmax = trans.max(axis=(1, 2), keepdims=True)
@@ -135,7 +154,7 @@ def posteriors(
         while t >= 0:
             beta[t] = _log_backward(_log(beta[t + 1]), trans[t], emit[t + 1])
             t = kern.backward_loop(tr, new_seg, beta, t - 1)
-        return _posterior(alpha, beta, trans, emit, new_seg, state)
+        return _posterior(alpha, beta, trans, emit, new_seg)
     vsum = np.add.reduce  # as in viterbi: the loops are per-call overhead bound
     starts = new_seg.tolist()
     for t in range(1, n):
@@ -162,15 +181,15 @@ def posteriors(
                 nb /= z
             b = nb
         beta[t] = b
-    return _posterior(alpha, beta, trans, emit, new_seg, state)
+    return _posterior(alpha, beta, trans, emit, new_seg)
 
 
-def _posterior(alpha, beta, trans, emit, new_seg, state) -> np.ndarray:
+def _posterior(alpha, beta, trans, emit, new_seg) -> np.ndarray:
     n = len(alpha)
     p = alpha * beta
-    z = p.sum(axis=1)
-    ok = z > 0
-    post = np.where(ok, p[np.arange(n), state] / np.where(ok, z, 1.0), 0.0)
+    z = p.sum(axis=1, keepdims=True)
+    ok = z[:, 0] > 0
+    post = np.where(ok[:, None], p / np.where(ok[:, None], z, 1.0), 0.0)
     # Where alpha has its mass only on states whose scaled backward message underflowed
     # (a move that costs hundreds of nats, from the only state possible), the product
     # is 0: take that step's posterior in log space from the next step's message.
@@ -178,7 +197,7 @@ def _posterior(alpha, beta, trans, emit, new_seg, state) -> np.ndarray:
         if t + 1 < n and not new_seg[t + 1]:
             with np.errstate(divide="ignore"):
                 lb = _lse(trans[t] + (emit[t + 1] + _log(beta[t + 1]))[None, :], axis=1)
-            post[t] = _normalise_log(_log(alpha[t]) + lb)[state[t]]
+            post[t] = _normalise_log(_log(alpha[t]) + lb)
     return np.clip(post, 0.0, 1.0)
 
 

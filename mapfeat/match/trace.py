@@ -13,10 +13,11 @@ from numpy.lib.stride_tricks import sliding_window_view
 # at module level: scipy.optimize takes ~0.25 s to import, which the first trace
 # matched paid when this was imported inside the along-route fit
 from scipy.optimize import isotonic_regression
+from scipy.special import ndtr
 
 from mapfeat.errors import EmptyGraphError, InputError, MatchError
 from mapfeat.match.config import MATCHED_COLUMNS, MatchConfig, MatchResult
-from mapfeat.match.hmm import posteriors, viterbi
+from mapfeat.match.hmm import posterior_matrix, viterbi
 from mapfeat.match.odometry import (
     DeadReckoning,
     can_clock_offset,
@@ -432,7 +433,7 @@ class Matcher:
 
         t2 = time.perf_counter()
         state, seg = viterbi(emit, trans)
-        prob = posteriors(emit, trans, seg, state)
+        post = posterior_matrix(emit, trans, seg)
         if len(state) > 1 and still_gap.any():
             seg = seg + np.r_[0, np.cumsum(still_gap)]
         timing["viterbi_s"] = time.perf_counter() - t2
@@ -442,6 +443,9 @@ class Matcher:
         ch_edge = CE[rows, state]
         ch_off = CO[rows, state]
         routes, route_pos = self._reconstruct(ch_edge, ch_off, seg, uturn_mid, state, bound)
+        prob = _route_posterior(post, CE, seg, routes, route_pos)
+        # each fix's placement error along the route, as a fraction of sigma
+        along = np.full(m, cfg.along_sigma_gps)
         # per valid fix: edge index, offset, snapped point, distance
         f_e = np.full(m, -1, dtype=np.int64)
         f_o = np.full(m, np.nan)
@@ -486,6 +490,7 @@ class Matcher:
                 (f_e, f_o, f_px, f_py, f_d),
                 dr,
                 odom,
+                along,
             )
             if offset is not None:
                 stats["can_clock_offset"] = offset
@@ -539,6 +544,10 @@ class Matcher:
                     f_py,
                     f_d,
                 )
+        # prob: that the fix is on its edge = the route is right there (the posterior)
+        # x its placement along the route is on this side of the edge's end nodes
+        on = f_e >= 0
+        fix_prob[on] *= _side_probability(f_o[on], self.edge_len[f_e[on]], sigma * along[on])
         matched = self._matched_frame(
             trace, n, ts_us, vidx, f_e, f_o, f_px, f_py, f_d, fix_seg, fix_prob
         )
@@ -734,10 +743,13 @@ class Matcher:
         out,
         dr=None,
         odom=None,
+        along=None,
     ) -> float | None:
         """Place ``fixes`` (time order, kept and thinned) on the matched route by a
         monotone fit (in place into ``out`` = ``(f_e, f_o, f_px, f_py, f_d)``); return
-        the CAN clock's offset found (s), if any.
+        the CAN clock's offset found (s), if any. ``along`` (per fix of the trace, in
+        place): the placement's error along the route as a fraction of σ_z, set here
+        for the fixes the dead-reckoning fit placed with an odometer.
 
         Each fix is observed at its own nearest candidate on the route between its kept
         neighbours (widened by ``smooth_window_m``); a fix without one at the
@@ -837,6 +849,7 @@ class Matcher:
             if offset is not None:
                 dr = odom.at(t_s + offset)
         fcfg = cfg
+        dr_along = cfg.along_sigma_dead_reckoning
         if (
             dr is None
             and cfg.odometry
@@ -849,6 +862,7 @@ class Matcher:
             # nearly free of it, and the fit below can carry the bias it sees across the
             # road before a turn into the position along the road after it (step 12)
             dr = _own_odometer(len(t_s), fixes, fit, piece)
+            dr_along = cfg.along_sigma_own_odometer
             fcfg = replace(
                 cfg, odometry_rel=cfg.gps_odometer_rel, odometry_abs_m=cfg.gps_odometer_abs_m
             )
@@ -869,6 +883,10 @@ class Matcher:
                         ),
                         weights=wgt[i0:i1],
                     ).x
+                    if along is not None:  # fixes the odometer links to a neighbour
+                        link = np.diff(dr.odo_gap[fi]) == 0
+                        linked = np.r_[link, False] | np.r_[False, link]
+                        along[fi[linked]] = dr_along
                 # the ends stay where the HMM put them at most (so the route's first
                 # and last edges hold a fix; lowering the first / raising the last
                 # keeps the fit monotone)
@@ -1378,3 +1396,41 @@ def _check_not_swapped(box, lat: np.ndarray, lon: np.ndarray, margin_deg: float 
         raise MatchError(
             "lat and lon look swapped (the trace is inside the graph's bounds only when swapped)"
         )
+
+
+def _route_posterior(post, CE, seg, routes, route_pos) -> np.ndarray:
+    """Per kept step, the posterior mass of its candidates on the matched route from the
+    edge before the previous step's to the edge after the next step's: that the route
+    is right there, whichever of its edges the step is on (near a node the posterior
+    splits between the two edges of one road; the placement along the route decides
+    between them)."""
+    nk = len(seg)
+    allr = np.concatenate([np.asarray(r, dtype=np.int64) for r in routes])
+    nr = len(allr)
+    base = np.zeros(len(routes), dtype=np.int64)
+    np.cumsum([len(r) for r in routes[:-1]], out=base[1:])
+    ridx = base[seg] + route_pos
+    lo, hi = ridx.copy(), ridx.copy()
+    if nk > 1:
+        same = seg[1:] == seg[:-1]
+        lo[1:] = np.where(same, np.minimum(ridx[:-1], ridx[1:]), ridx[1:])
+        hi[:-1] = np.where(same, np.maximum(ridx[1:], ridx[:-1]), ridx[:-1])
+    # and one edge beyond: a step near a node has its mass split with the next edge
+    ends = base + np.array([len(r) for r in routes], dtype=np.int64) - 1
+    lo, hi = np.maximum(lo - 1, base[seg]), np.minimum(hi + 1, ends[seg])
+    big = np.int64(nr + 1)
+    okey = np.sort(allr * big + np.arange(nr, dtype=np.int64))
+    ce = np.where(CE >= 0, CE, 0)
+    p = np.searchsorted(okey, ce * big + lo[:, None])
+    pc = np.minimum(p, nr - 1)
+    on = (CE >= 0) & (p < nr) & (okey[pc] // big == ce) & (okey[pc] % big <= hi[:, None])
+    return np.clip((post * on).sum(axis=1), 0.0, 1.0)
+
+
+def _side_probability(offset: np.ndarray, length: np.ndarray, sd: np.ndarray) -> np.ndarray:
+    """Probability that a position placed at ``offset`` on an edge of ``length``, with
+    a Gaussian error of ``sd`` along the route (0: none), is on that edge (between its
+    ends)."""
+    with np.errstate(divide="ignore", invalid="ignore"):
+        p = ndtr(offset / sd) + ndtr((length - offset) / sd) - 1.0
+    return np.where(sd > 0, np.clip(p, 0.0, 1.0), 1.0)
