@@ -1,6 +1,6 @@
 """Benchmark of the map matcher: accuracy and speed on the shared Kubička tracks, the
 same tracks thinned to one fix every 5/10/30 s, memory on a 20,000+ fix trace, the
-posterior reliability on simulated drives, and leuvenmapmatching on a few tracks for a
+reliability of `prob` on simulated drives, and leuvenmapmatching on a few tracks for a
 like-for-like speed ratio.
 
 Run from the repository root::
@@ -367,7 +367,7 @@ def main(argv=None) -> int:
 
 
 def _plot_reliability(sim: dict, path: Path) -> None:
-    """The posterior's reliability curve on the simulated drives (1 Hz and 10 Hz)."""
+    """The reliability curve of `prob` on the simulated drives (1 Hz and 10 Hz)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -401,7 +401,7 @@ def _plot_reliability(sim: dict, path: Path) -> None:
     ax.axvline(0.9, color="0.8", lw=1)
     ax.set_xlim(0, 1.02)
     ax.set_ylim(0, 1.02)
-    ax.set_xlabel("posterior prob of the matched edge (bin mean)")
+    ax.set_xlabel("prob that the fix is on its matched edge (bin mean)")
     ax.set_ylabel("fraction of fixes on the true edge")
     ax.set_title("Matcher reliability, simulated drives (5 seeds)\nmarker area ~ fixes per bin")
     ax.legend(loc="lower right")

@@ -643,6 +643,46 @@ def test_prob_is_low_only_where_the_fix_may_be_across_a_node():
     assert abs(s[nearest]) < 3.0 and 0.4 < p[nearest] < 0.85
 
 
+def _stub_graph():
+    # a two-way main road y = 0 and a two-way dead-end stub north at x = 500, 80 m long
+    return make_graph(
+        [
+            (0, 0, 1, [(0, 0), (500, 0)], False),
+            (1, 1, 2, [(500, 0), (1000, 0)], False),
+            (2, 1, 3, [(500, 0), (500, 80)], False),
+        ]
+    )
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_a_burst_of_multipath_fixes_does_not_drive_a_side_road(seed):
+    # four fixes in a row (too many for the lone-jump rule) 40 m off the main road, on
+    # the stub: the plain Gaussian emission costs them 50-100 nats each on the main road,
+    # so the route drives the stub out and back; with the outlier floor at 3 sigma they
+    # cost at most 4.5 nats each and the main road stays the route
+    g = _stub_graph()
+    rng = np.random.default_rng(seed)
+    x = np.arange(100, 900, 10.0)
+    xs, ys = x + rng.normal(0, 3, len(x)), rng.normal(0, 3, len(x))
+    burst = np.flatnonzero(x >= 480)[:4]
+    xs[burst] = 500 + rng.normal(0, 3, 4)
+    ys[burst] = 40 + rng.normal(0, 3, 4)
+    tr = make_trace(xs, ys)
+    main = [edge_of(g, 0, 1), edge_of(g, 1, 2)]
+    assert match_trace(g, tr).route["edge_id"].tolist() == main
+    plain = match_trace(g, tr, MatchConfig(emission_floor_sigma=0.0))
+    assert plain.route["edge_id"].tolist() != main
+    # a car that drives up the stub and back at 10 m/s is still matched there
+    up = np.arange(10, 75, 10.0)
+    px = np.r_[
+        np.arange(100, 500, 10.0), np.full(len(up) * 2 - 1, 500.0), np.arange(500, 900, 10.0)
+    ]
+    py = np.r_[np.zeros(40), up, up[::-1][1:], np.zeros(40)]
+    tr = make_trace(px + rng.normal(0, 3, len(px)), py + rng.normal(0, 3, len(px)))
+    stub = [edge_of(g, 0, 1), edge_of(g, 1, 3), edge_of(g, 3, 1), edge_of(g, 1, 2)]
+    assert match_trace(g, tr).route["edge_id"].tolist() == stub
+
+
 def test_isolated_outlier_does_not_break_the_segment():
     # main road y=0; a parallel road at y=40 joined to it only 2 km away
     g = make_graph(
@@ -749,9 +789,13 @@ def test_stop_before_a_junction_stays_on_the_approach_edge():
     s = np.where(m["edge_id"] == edge_of(g, 0, 1), 0.0, 100.0) + m["offset_m"]
     assert (np.diff(s.to_numpy()) >= -1e-6).all()
     # without the stop model and the lone-jump rule (both take the jumps out of the
-    # HMM) the jitter and the jumps loop through the junction
-    old = match_trace(g, tr, MatchConfig(stop_radius_factor=0.0, outlier_fix_max_dt_s=0.0))
+    # HMM) and the emission's outlier floor the jitter and the jumps loop through the
+    # junction; the floor alone keeps the jumps from pulling the route there
+    bare = dict(stop_radius_factor=0.0, outlier_fix_max_dt_s=0.0)
+    old = match_trace(g, tr, MatchConfig(**bare, emission_floor_sigma=0.0))
     assert len(old.route) > 2
+    floor_only = match_trace(g, tr, MatchConfig(**bare))
+    assert floor_only.route["edge_id"].tolist() == res.route["edge_id"].tolist()
 
 
 def test_smoothing_can_be_switched_off():

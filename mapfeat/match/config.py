@@ -31,6 +31,14 @@ class MatchConfig:
         [``sigma_min``, ``sigma_max``].
     sigma_min, sigma_max
         Bounds of the estimated σ_z.
+    emission_floor_sigma, emission_floor_max_dt_s
+        The emission is a Gaussian in the distance with a floor: ``exp(-d²/2σ_z²) +
+        exp(-k²/2)`` for ``k`` = ``emission_floor_sigma``, a mixture with outliers
+        (multipath fixes, a road drawn metres off in the map), so that a candidate 8σ_z
+        from the fix costs little more than one 3σ_z off and the route decides between
+        them. Only for a fix with a neighbour at most ``emission_floor_max_dt_s`` away
+        in time: in a sparse trace the route between fixes is free, and each fix is the
+        only evidence of where the car went (0: the plain Gaussian).
     beta
         Scale of the exponential transition on |route − great-circle|; ``None``:
         estimated per trace (the median over steps of the best pair's deviation / ln 2),
@@ -176,6 +184,8 @@ class MatchConfig:
     sigma_z: float | None = None
     sigma_min: float = 2.0
     sigma_max: float = 30.0
+    emission_floor_sigma: float = 3.0
+    emission_floor_max_dt_s: float = 3.0
     beta: float | None = 3.0
     beta_min: float = 1.0
     beta_max: float = 50.0

@@ -22,10 +22,11 @@ __all__ = ["match_store", "STAGE", "MATCH_CODE"]
 #: Stage name of this job in the store's ``errors`` table.
 STAGE = "match"
 #: Version of the matcher's output semantics, part of every fingerprint.
-MATCH_CODE = "match-v7"
+MATCH_CODE = "match-v8"
 # v2: stop model, along-route placement; v3: lone jumps at every rate; v4: dead reckoning
 # from the drive's CAN; v5: the CAN clock's offset estimated; v6: the odometer's noise per
-# second, not per step; v7: prob is that of the fix's edge (route posterior x placement)
+# second, not per step; v7: prob is that of the fix's edge (route posterior x placement);
+# v8: the emission's outlier floor
 
 
 def _make_state(store_root: str, graph_dir: str, config: MatchConfig, digest: dict, force: bool):

@@ -350,6 +350,13 @@ class Matcher:
             CD[srow, srank] = k_dist
             CI[srow, srank] = sel
             emit = -0.5 * (CD / sigma) ** 2
+            if cfg.emission_floor_sigma > 0 and nk > 1:
+                # robust: a floor for outliers, where a neighbour close in time lets the
+                # route judge the fix (a sparse trace's fixes are each its only evidence)
+                gap = np.diff(ht)
+                near = np.minimum(np.r_[np.inf, gap], np.r_[gap, np.inf])
+                near = near <= cfg.emission_floor_max_dt_s
+                emit[near] = np.logaddexp(emit[near], -0.5 * cfg.emission_floor_sigma**2)
             emit[CE < 0] = -np.inf
 
             # transitions
