@@ -457,6 +457,24 @@ def test_kubicka_route_accuracy(shared_data, name):
 
 
 @pytest.mark.shared
+@pytest.mark.slow
+def test_kubicka_mean_accuracy_on_every_track(shared_data):
+    # the target: mean correct >= 0.985 over all 34 dev tracks at 1 Hz, none
+    # failing (0.9860; 0.9847 without the emission's outlier floor, docs/match.md)
+    from mapfeat.graph.kubicka import kubicka_to_graph
+    from mapfeat.match.kubicka import read_kubicka, route_correct
+
+    root = shared_data / "kubicka2015-dev"
+    scores = []
+    for d in sorted(p for p in root.iterdir() if p.is_dir()):
+        track = read_kubicka(d)
+        res = match_trace(kubicka_to_graph(d), track.trace)
+        scores.append(route_correct(track, res.route["edge_id"].to_numpy()))
+    assert len(scores) == 34
+    assert np.mean(scores) >= 0.985, np.round(scores, 4)
+
+
+@pytest.mark.shared
 def test_kubicka_scorer_known_answers(shared_data):
     from mapfeat.match.kubicka import read_kubicka, route_correct
 
