@@ -84,10 +84,8 @@ def posteriors(
 
     Parameters
     ----------
-    emit, trans
-        As for :func:`viterbi`.
-    segment
-        Segment number per step, from :func:`viterbi`; messages do not cross breaks.
+    emit, trans, segment
+        As for :func:`posterior_matrix`.
     state
         Chosen state per step.
 
