@@ -166,15 +166,11 @@ def dead_reckoning(
     ----------
     t_fix
         Fix times (s, increasing; the matcher's time axis).
-    can_t, can_speed_kmh, can_steering_deg
-        CAN samples on the same time axis (s, any order). The integrals run at the CAN
-        rate, so a turn's heading is not cut to the GPS rate.
+    can_t, can_speed_kmh, can_steering_deg, steering_ratio, wheelbase_m, max_dt_s
+        As for :func:`can_odometer`; the integrals run at the CAN rate, so a turn's
+        heading is not cut to the GPS rate.
     gps_speed_kmh
         The GPS's own speed at each fix: the odometer when there is no CAN.
-    steering_ratio, wheelbase_m
-        Nominal vehicle: the fit estimates the true scale of the heading per stretch.
-    max_dt_s
-        A longer step between two samples is unknown (the CAN bus was silent).
 
     Returns
     -------
