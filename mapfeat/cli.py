@@ -15,7 +15,7 @@ from mapfeat.errors import MapfeatError
 
 __all__ = ["main", "VERBS"]
 
-# verb -> module implementing it (SPEC §2 fixes the verb names).
+# verb -> module implementing it (the verb names are a fixed public interface).
 VERBS: dict[str, str] = {
     "graph": "mapfeat.graph._cli",
     "simulate": "mapfeat.simulate._cli",
@@ -26,6 +26,10 @@ VERBS: dict[str, str] = {
     "train": "mapfeat.train._cli",
     "evaluate": "mapfeat.evaluate._cli",
     "demo": "mapfeat.demo",
+    "verify": "mapfeat.store._cli_verify",
+    "import": "mapfeat.io._cli_import",
+    "export": "mapfeat.io._cli_export",
+    "view": "mapfeat.view._cli",
 }
 
 
