@@ -25,6 +25,8 @@ __all__ = [
     "ExtractError",
     "EngineError",
     "NotBuiltError",
+    "OutputDirError",
+    "CheckpointError",
 ]
 
 
@@ -86,3 +88,11 @@ class EngineError(MapfeatError):
 
 class NotBuiltError(MapfeatError):
     """A CLI verb or option that the project does not implement yet."""
+
+
+class OutputDirError(InputError):
+    """An output folder that mapfeat may not write or replace (not provably its own)."""
+
+
+class CheckpointError(InputError):
+    """A run folder's checkpoint or normalisation file is unreadable, unsafe or mismatched."""
