@@ -470,7 +470,12 @@ def test_report_is_atomic_on_failure(tmp_path):
     (out / "notes.txt").unlink()
     evaluate_predictions(runs[:1], None, out, figures=False)
     evaluate_predictions(runs[:1], None, out, figures=False)  # replaces its own report
-    assert sorted(p.name for p in out.iterdir()) == ["metrics.csv", "predictions", "report.md"]
+    assert sorted(p.name for p in out.iterdir()) == [
+        ".mapfeat-output.json",
+        "metrics.csv",
+        "predictions",
+        "report.md",
+    ]
     back = pd.read_parquet(out / "predictions" / "model1_camera.parquet")
     assert back["drive_id"].iloc[0] == "0000" and len(back) == 60
     assert sorted(p.name for p in tmp_path.iterdir()) == ["r"]

@@ -18,6 +18,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from mapfeat._outdir import check_output_dir, replace_output_dir
 from mapfeat.errors import InputError
 from mapfeat.evaluate.config import DEFAULT_CONFIG, EvalConfig
 from mapfeat.evaluate.diagnosis import FEATURE_COLUMNS, diagnose, road_attributes
@@ -193,13 +194,8 @@ def _qualitative(con, preps, runs, sources_idx, config, path) -> bool:
 
 
 def _check_out(out: Path) -> None:
-    """Refuse to replace anything but an earlier report (or an empty folder)."""
-    if not out.exists():
-        return
-    if not out.is_dir():
-        raise InputError(f"{out}: exists and is not a folder")
-    if any(out.iterdir()) and not (out / "report.md").exists():
-        raise InputError(f"{out}: folder exists and is not a mapfeat report; choose another --out")
+    """Refuse to replace anything but an earlier report of ours (or an empty folder)."""
+    check_output_dir(out, "evaluate", what="mapfeat report")
 
 
 def evaluate_predictions(
@@ -313,15 +309,8 @@ def evaluate_predictions(
             p.df.to_parquet(tmp / "predictions" / f"{r.name}.parquet", index=False)
         for name, res in pid.items():
             res.predictions.to_parquet(tmp / "predictions" / f"{name}+PID.parquet", index=False)
-        if out.exists():
-            old = out.with_name(f".{out.name}.old")
-            if old.exists():
-                shutil.rmtree(old)
-            out.rename(old)
-            tmp.rename(out)
-            shutil.rmtree(old)
-        else:
-            tmp.rename(out)
+        # the marker lists what is in tmp now: only that is replaced by a later run
+        replace_output_dir(tmp, out, "evaluate", what="mapfeat report")
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
