@@ -447,6 +447,49 @@ def test_comfort_loss_hand_computed():
     assert float(phys["comfort"]) == pytest.approx((2 * 6 + 0.5 * 3 * 4) * 100)
 
 
+def test_accuracy_and_comfort_share_units_on_z_scores():
+    """On z-scores, accuracy / comfort must be the ratio it has in degrees and km/h.
+
+    Known small errors (10° of steering, 2 km/h of speed, far below one std) and known
+    second differences: in physical units SmoothL1 (β = 1°, 1 km/h) is |e| − 0.5, so the
+    paper's ratio is fixed by hand; the normalised objective must give the same ratio, per
+    channel, and its terms must be the physical ones divided by the std.
+    """
+    std_s, std_v = 85.0, 18.0
+    norm = {
+        "steering_deg": {"mean": 10.0, "std": std_s},
+        "speed_kmh": {"mean": 30.0, "std": std_v},
+    }
+    cfg = TrainConfig().replace({"objective.comfort": True, "data.horizon2_s": 0.0})
+    o = cfg.data.drivelet_steps
+    steps = torch.arange(float(o))
+    for ch, std, err in ((0, std_s, 10.0), (1, std_v, 2.0)):
+        truth = torch.zeros(1, o, 1, 2)
+        pred = truth.clone()
+        pred[0, :, 0, ch] = err + 0.1 * steps**2  # error >= err, second difference 0.2
+        # hand: accuracy Σ_o (|e_o| − 0.5); comfort (O − 2) · 0.2 / 0.01
+        acc_phys = float(((err + 0.1 * steps**2) - 0.5).sum())
+        com_phys = (o - 2) * 0.2 * 100.0
+        z = (pred - torch.tensor([10.0, 30.0])) / torch.tensor([std_s, std_v])
+        zt = (truth - torch.tensor([10.0, 30.0])) / torch.tensor([std_s, std_v])
+        terms = Objective(cfg, norm).generator_terms(z, zt)
+        assert float(terms["accuracy"]) * std == pytest.approx(acc_phys, rel=1e-4)
+        assert float(terms["comfort"]) * std == pytest.approx(com_phys, rel=1e-4)
+        ratio = float(terms["accuracy"]) / float(terms["comfort"])
+        assert ratio == pytest.approx(acc_phys / com_phys, rel=1e-4)
+        phys = Objective(cfg.replace({"objective.units": "physical"}), norm)
+        pt = phys.generator_terms(z, zt)
+        assert float(pt["accuracy"]) == pytest.approx(acc_phys, rel=1e-4)
+    # SmoothL1 keeps torch's definition at β = 1 and its quadratic zone below β
+    from mapfeat.train.objective import smooth_l1
+
+    e = torch.tensor([[-3.0, 0.25], [0.5, 2.0]])
+    ref = torch.nn.functional.smooth_l1_loss(e, torch.zeros_like(e), reduction="none")
+    assert torch.allclose(smooth_l1(e, 1.0), ref)
+    got = smooth_l1(e, torch.tensor([1.0, 0.5]))
+    assert torch.allclose(got, torch.tensor([[2.5, 0.0625], [0.125, 1.75]]))
+
+
 def test_adversarial_steps_move_d_and_g_the_right_way(store_dir):
     from mapfeat.train.trainer import train_step
 

@@ -5,17 +5,23 @@ normalised units (z-scores with the training split's mean and std), shape
 ``[B, O, n_h, 2]`` with the last axis (steering, speed). With ``units = "physical"``
 they are mapped back to degrees and km/h first.
 
-- accuracy: ``Σ_o ℓ(ŝ_o − s_o) + λ ℓ(v̂_o − v_o)`` with ℓ = SmoothL1 (β = 1) or L1, on the
-  0.5 s head, plus ``horizon2_weight`` times the same on the 1 s head;
+- accuracy: ``Σ_o ℓ(ŝ_o − s_o) + λ ℓ(v̂_o − v_o)`` with ℓ = SmoothL1 or L1, on the
+  0.5 s head, plus ``horizon2_weight`` times the same on the 1 s head. SmoothL1's β is
+  1° of steering and 1 km/h of speed (the paper's SmoothL1 on degrees and km/h); on
+  z-scores it is β / std of the channel, not 1;
 - comfort: ``Σ_{o=2}^{O−1} (|ŝ_{o−1} − 2ŝ_o + ŝ_{o+1}| + λ|v̂_{o−1} − 2v̂_o + v̂_{o+1}|) / (1/f)²``
   on the 0.5 s head, f = 1 / step_s (the literal ×100 at 10 Hz);
 - human-likeness: ``−log D(B̂)`` (BCE of D's logit against "human"), with D trained on
   ``BCE(D(B), 1) + BCE(D(B̂), 0)``.
 
-Because accuracy and comfort are both linear in the values, z-scoring divides both by
-the same std per channel: ζ1 keeps the paper's balance between them channel by channel,
-while λ = 1 then weighs steering and speed by their spread (1 std of steering ≙ 1 std of
-speed) instead of 1° ≙ 1 km/h.
+Units. On z-scores, L1 and the comfort term are both the physical value divided by the
+channel's std, and so is SmoothL1 when its β is scaled the same way (β_z = β / std):
+``smoothl1_z(e / σ; β / σ) = smoothl1(e; β) / σ``. So, channel by channel, the ratio of
+accuracy to comfort, and the meaning of ζ1, is the same as in degrees and km/h. (With
+β = 1 on z-scores, 85° of steering on the demo, every error under one std would be in
+SmoothL1's quadratic zone, ``0.5 e²``, while comfort stays linear: comfort would weigh
+far more than ζ1 says.) What z-scoring does change is λ: λ = 1 then weighs one std of
+steering like one std of speed instead of 1° like 1 km/h.
 """
 
 from __future__ import annotations
@@ -26,6 +32,8 @@ import torch.nn.functional as F
 from mapfeat.train.config import TrainConfig
 
 __all__ = [
+    "SMOOTHL1_BETA",
+    "smooth_l1",
     "accuracy_loss",
     "comfort_loss",
     "generator_adversarial_loss",
@@ -34,12 +42,52 @@ __all__ = [
 ]
 
 
+#: SmoothL1's β in physical units: 1° of steering-wheel angle, 1 km/h of speed.
+SMOOTHL1_BETA = 1.0
+
+
+def smooth_l1(err: torch.Tensor, beta: torch.Tensor | float) -> torch.Tensor:
+    """Elementwise SmoothL1 of ``err`` with a β per last-axis channel.
+
+    Parameters
+    ----------
+    err
+        Errors, ``[..., C]``.
+    beta
+        β (> 0), a scalar or one value per channel (``[C]``).
+
+    Returns
+    -------
+    torch.Tensor
+        ``0.5 e² / β`` where ``|e| < β``, else ``|e| − 0.5 β`` (torch's ``smooth_l1_loss``).
+    """
+    beta = torch.as_tensor(beta, dtype=err.dtype, device=err.device)
+    a = err.abs()
+    return torch.where(a < beta, 0.5 * a * a / beta, a - 0.5 * beta)
+
+
 def accuracy_loss(
-    pred: torch.Tensor, target: torch.Tensor, lam: float = 1.0, kind: str = "smoothl1"
+    pred: torch.Tensor,
+    target: torch.Tensor,
+    lam: float = 1.0,
+    kind: str = "smoothl1",
+    beta: torch.Tensor | float = SMOOTHL1_BETA,
 ) -> torch.Tensor:
-    """``mean_b Σ_o ℓ(ŝ − s) + λ ℓ(v̂ − v)`` over ``[B, O, 2]`` tensors."""
+    """``mean_b Σ_o ℓ(ŝ − s) + λ ℓ(v̂ − v)`` over ``[B, O, 2]`` tensors.
+
+    Parameters
+    ----------
+    pred, target
+        ``[B, O, 2]`` (steering, speed), in the loss's units.
+    lam
+        λ, the weight of speed.
+    kind
+        ``"smoothl1"`` or ``"l1"``.
+    beta
+        SmoothL1's β in the units of ``pred`` (scalar or one per channel).
+    """
     if kind == "smoothl1":
-        err = F.smooth_l1_loss(pred, target, reduction="none", beta=1.0)
+        err = smooth_l1(pred - target, beta)
     else:
         err = (pred - target).abs()
     per = err[..., 0] + lam * err[..., 1]
@@ -87,6 +135,8 @@ class Objective:
         self._mean = torch.tensor(
             [norm["steering_deg"]["mean"], norm["speed_kmh"]["mean"]], dtype=torch.float32
         )
+        # β of 1° / 1 km/h, in the units the loss is computed in (see the module docstring)
+        self.beta = SMOOTHL1_BETA / (torch.ones(2) if self.physical else self._std)
 
     def units(self, x: torch.Tensor) -> torch.Tensor:
         """Normalised values → the loss's units."""
@@ -104,10 +154,11 @@ class Objective:
         """Loss terms of G: ``accuracy``, ``comfort``, ``human`` and their weighted ``total``."""
         c = self.cfg
         p, t = self.units(pred), self.units(target)
-        acc = accuracy_loss(p[:, :, 0], t[:, :, 0], c.lambda_speed, c.loss)
+        beta = self.beta.to(p.device)
+        acc = accuracy_loss(p[:, :, 0], t[:, :, 0], c.lambda_speed, c.loss, beta)
         for h in range(1, self.n_h):
             acc = acc + c.horizon2_weight * accuracy_loss(
-                p[:, :, h], t[:, :, h], c.lambda_speed, c.loss
+                p[:, :, h], t[:, :, h], c.lambda_speed, c.loss, beta
             )
         terms = {"accuracy": acc}
         total = acc
