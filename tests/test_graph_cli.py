@@ -38,7 +38,8 @@ def test_cli_builds_tiny_town(tmp_path, capsys):
     rc, stdout, _ = run_cli(["--osm", str(TINY_TOWN), "--out", str(out)], capsys)
     assert rc == 0
     assert "21 nodes, 43 directed edges" in stdout and "2 traffic signals, 2 crossings" in stdout
-    assert sorted(p.name for p in out.iterdir()) == ["edges.parquet", "meta.json", "nodes.parquet"]
+    names = sorted(p.name for p in out.iterdir())
+    assert names == [".mapfeat-output.json", "edges.parquet", "meta.json", "nodes.parquet"]
     meta = json.loads((out / "meta.json").read_text())
     assert meta["version"] == 1 and meta["source"]["kind"] == "osm"
     assert meta["projection"]["proj"].startswith("+proj=tmerc")

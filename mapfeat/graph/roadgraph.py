@@ -852,21 +852,21 @@ class RoadGraph:
         Parameters
         ----------
         path
-            Target folder. An existing graph folder there (one holding ``meta.json``) or
-            an empty folder is replaced; any other existing path is refused.
+            Target folder. An existing graph folder there (one carrying the marker
+            ``.mapfeat-output.json`` of an earlier save, and nothing else) or an empty
+            folder is replaced; any other existing path is refused.
 
         Returns
         -------
         pathlib.Path
             The folder written.
         """
+        from mapfeat._outdir import check_output_dir, replace_output_dir
         from mapfeat.graph.geoparquet import write_geoparquet
 
         root = Path(path)
-        if root.exists() and not (
-            root.is_dir() and (not any(root.iterdir()) or (root / "meta.json").is_file())
-        ):
-            raise InputError(f"{root}: exists and is not a graph folder; refusing to overwrite")
+        # only an empty folder or an earlier graph carrying our marker is ever replaced
+        check_output_dir(root, "graph", what="graph folder")
         created = [a for a in [root.parent, *root.parent.parents] if not a.exists()]
         root.parent.mkdir(parents=True, exist_ok=True)
         tmp = Path(tempfile.mkdtemp(prefix=f".{root.name}.tmp-", dir=root.parent))
@@ -878,13 +878,7 @@ class RoadGraph:
             (tmp / "meta.json").write_text(
                 json.dumps(self.meta, indent=2, sort_keys=True, default=str)
             )
-            if root.exists():
-                old = Path(tempfile.mkdtemp(prefix=f".{root.name}.old-", dir=root.parent))
-                os.rename(root, old / "g")
-                os.rename(tmp, root)
-                shutil.rmtree(old, ignore_errors=True)
-            else:
-                os.rename(tmp, root)
+            replace_output_dir(tmp, root, "graph", what="graph folder")
         except BaseException:
             shutil.rmtree(tmp, ignore_errors=True)
             for d in created:  # deepest first; only the (now empty) folders made here

@@ -12,6 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
+from mapfeat._outdir import check_output_dir, replace_output_dir
 from mapfeat.errors import InputError, MapfeatError
 from mapfeat.simulate.config import SimConfig
 from mapfeat.simulate.driver import (
@@ -42,7 +43,7 @@ def simulate(out_dir: str | os.PathLike[str], config: SimConfig = SimConfig()) -
     installed); ``OUT/simulate.json`` (the configuration). Everything is written into a
     temporary folder beside ``OUT`` and renamed into place at the end, so a failure
     leaves nothing behind. An existing ``OUT`` is replaced only if it is empty or an
-    earlier simulator output.
+    earlier simulator output (marked by ``OUT/.mapfeat-output.json``, see :mod:`mapfeat._outdir`).
 
     Parameters
     ----------
@@ -62,14 +63,8 @@ def simulate(out_dir: str | os.PathLike[str], config: SimConfig = SimConfig()) -
         ``out_dir`` cannot be written or holds something else.
     """
     out = Path(out_dir)
-    if out.exists():
-        if not out.is_dir():
-            raise InputError(f"{out}: exists and is not a folder")
-        if any(out.iterdir()) and not (out / MANIFEST_NAME).is_file():
-            raise InputError(
-                f"{out}: folder is not empty and is not a simulator output; "
-                "remove it or choose another --out"
-            )
+    # only an empty folder or an earlier output carrying our marker is ever replaced
+    check_output_dir(out, "simulate", what="simulator output")
     parent = out.absolute().parent
     existing = next(p for p in (parent, *parent.parents) if p.exists())
     if not existing.is_dir():
@@ -82,14 +77,7 @@ def simulate(out_dir: str | os.PathLike[str], config: SimConfig = SimConfig()) -
         raise InputError(f"{out}: cannot write there: {exc.strerror or exc}") from None
     try:
         _simulate_into(tmp, config)
-        if out.exists():
-            old = Path(tempfile.mkdtemp(prefix=f".{out.name}.old-", dir=parent))
-            old.rmdir()
-            os.rename(out, old)
-            os.rename(tmp, out)
-            shutil.rmtree(old, ignore_errors=True)
-        else:
-            os.rename(tmp, out)
+        replace_output_dir(tmp, out, "simulate", what="simulator output")
     except OSError as exc:
         shutil.rmtree(tmp, ignore_errors=True)
         raise InputError(f"{out}: cannot write there: {exc.strerror or exc}") from None
