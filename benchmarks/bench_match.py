@@ -341,12 +341,8 @@ def main(argv=None) -> int:
                 results["simulated"].update(
                     {f"{k} (with CAN 0.5 s late, {tag})": v for k, v in late.items()}
                 )
-            old = bench_simulated(
-                config=MatchConfig(smooth_along_route=False, stop_radius_factor=0.0)
-            )
-            results["simulated"].update(
-                {f"{k} (no stop model, no smoothing)": v for k, v in old.items()}
-            )
+            old = bench_simulated(config=MatchConfig(stop_radius_factor=0.0))
+            results["simulated"].update({f"{k} (no stop model)": v for k, v in old.items()})
         except Exception as exc:
             results["simulated"] = {"skipped": f"{type(exc).__name__}: {exc}"}
         print("leuvenmapmatching", flush=True)

@@ -239,17 +239,13 @@ def test_straight_road_noisy_fixes(straight):
     y = rng.normal(0, 4.0, len(x))
     xs = x + rng.normal(0, 4.0, len(x))
     tr = make_trace(xs, y)
-    # every fix in the HMM, each at its own candidate (no along-route smoothing)
-    res = match_trace(straight, tr, MatchConfig(thin_factor=0, smooth_along_route=False))
+    res = match_trace(straight, tr, MatchConfig(thin_factor=0))
     east = edge_of(straight, 0, 1)
     m = res.matched
     assert (m["edge_id"] == east).all()
     assert res.route["edge_id"].tolist() == [east]
-    # offset = the fix's projected position along the road (in the graph's projection)
     px, py = straight.to_xy(tr["lon"].to_numpy(), tr["lat"].to_numpy())
     x0, y0 = straight.node_xy[0]
-    np.testing.assert_allclose(m["offset_m"], px - x0, atol=0.05)
-    np.testing.assert_allclose(m["dist_m"], np.abs(py - y0), atol=0.05)
     # default: the along-route fit is monotone and nearer the truth than the projections
     sm = match_trace(straight, tr, MatchConfig(thin_factor=0)).matched
     assert (sm["edge_id"] == east).all() and (np.diff(sm["offset_m"]) >= -1e-9).all()
@@ -356,12 +352,11 @@ def test_break_time_gap_and_unmatched_fix(straight):
     assert sorted(res.route["segment"].unique()) == [0, 1]
 
 
-@pytest.mark.parametrize("centroid", [False, True])
-def test_dense_trace_thinned_and_interpolated(straight, centroid):
+def test_dense_trace_thinned_and_interpolated(straight):
     x = np.arange(100, 300, 0.8)  # 10 Hz at 8 m/s
     rng = np.random.default_rng(5)
     tr = make_trace(x + rng.normal(0, 1.5, len(x)), rng.normal(0, 1.5, len(x)), dt=0.1)
-    res = match_trace(straight, tr, MatchConfig(thin_centroid=centroid))
+    res = match_trace(straight, tr)
     m = res.matched
     assert res.stats["kept"] < len(x) / 2
     assert m["edge_id"].notna().all() and (m["edge_id"] == edge_of(straight, 0, 1)).all()
@@ -814,23 +809,6 @@ def test_stop_before_a_junction_stays_on_the_approach_edge():
     assert len(old.route) > 2
     floor_only = match_trace(g, tr, MatchConfig(**bare))
     assert floor_only.route["edge_id"].tolist() == res.route["edge_id"].tolist()
-
-
-def test_smoothing_can_be_switched_off():
-    g = make_graph([(0, 0, 1, [(0, 0), (1000, 0)], True)])
-    rng = np.random.default_rng(1)
-    t, xs, ys, _ = _stop_trace(10.0, rng)
-    tr = make_trace(xs, ys, t=t)
-    on = match_trace(g, tr).matched["offset_m"].to_numpy()
-    off = (
-        match_trace(g, tr, MatchConfig(smooth_along_route=False, stop_radius_factor=0.0))
-        .matched["offset_m"]
-        .to_numpy()
-    )
-    assert (np.diff(on) >= -1e-6).all()  # monotone along the route
-    assert np.isfinite(off).all() and not np.allclose(on, off)
-    with pytest.raises(ConfigError):
-        MatchConfig(smooth_along_route=1)
 
 
 def test_cli_ray_address_goes_with_ray_and_reaches_the_engine(tmp_path, capsys, monkeypatch):

@@ -198,10 +198,8 @@ class MatchConfig:
     route_factor: float = 5.0
     route_slack_m: float = 60.0
     uturn_penalty_m: float = 80.0
-    rescue_slack_m: float = 0.0
     outlier_skip: bool = True
     outlier_fix_max_dt_s: float = 3.0
-    spike_max_dt_s: float = 0.0
     max_gap_s: float = 180.0
     gap_still_factor: float = 3.0
     excursion_min_s: float = 60.0
@@ -209,12 +207,9 @@ class MatchConfig:
     excursion_radius_m: float = 50.0
     breakage_distance_m: float = 2000.0
     thin_factor: float = 2.0
-    thin_centroid: bool = False
     stop_radius_factor: float = 1.5
     stop_window_s: float = 3.0
     stop_min_fixes: int = 6
-    interpolate_min_speed_mps: float = 1.0
-    smooth_along_route: bool = True
     smooth_accel_psd: float = 10.0
     smooth_window_m: float = 15.0
     stop_snap_m: float = 5.0
@@ -247,7 +242,7 @@ class MatchConfig:
                 if f.name in ("sigma_z", "beta"):
                     continue
                 raise ConfigError(f"MatchConfig.{f.name} must not be None")
-            if f.name in ("outlier_skip", "thin_centroid", "smooth_along_route", "odometry"):
+            if f.name in ("outlier_skip", "odometry"):
                 if not isinstance(v, bool):
                     raise ConfigError(f"MatchConfig.{f.name} must be a bool, got {v!r}")
                 continue

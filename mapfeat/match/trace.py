@@ -265,19 +265,19 @@ class Matcher:
         # the HMM observation of each kept step: the fix itself, or the centroid and mean
         # time of its cluster (the kept fix and those thinned after it) where the
         # cluster is a stop (merged) or with thin_centroid
-        if nk and (cfg.thin_centroid or merged.any()):
+        if nk and merged.any():
             label = np.searchsorted(kept, with_c, side="right") - 1
             ccount = np.bincount(label, minlength=nk)
             hx = np.bincount(label, weights=x[with_c], minlength=nk) / ccount
             hy = np.bincount(label, weights=y[with_c], minlength=nk) / ccount
             ht = np.bincount(label, weights=t_s[with_c], minlength=nk) / ccount
-            single = ccount == 1 if cfg.thin_centroid else ~merged
-            if merged.any():  # a stop: its median position (robust to GPS outliers)
-                bounds = np.searchsorted(with_c, np.r_[kept, with_c[-1] + 1])
-                for j in np.flatnonzero(merged).tolist():
-                    pts = with_c[bounds[j] : bounds[j + 1]]
-                    hx[j] = np.median(x[pts])
-                    hy[j] = np.median(y[pts])
+            single = ~merged
+            # a stop: its median position (robust to GPS outliers)
+            bounds = np.searchsorted(with_c, np.r_[kept, with_c[-1] + 1])
+            for j in np.flatnonzero(merged).tolist():
+                pts = with_c[bounds[j] : bounds[j + 1]]
+                hx[j] = np.median(x[pts])
+                hy[j] = np.median(y[pts])
             hx = np.where(single, x[kept], hx)
             hy = np.where(single, y[kept], hy)
             ht = np.where(single, t_s[kept], ht)
@@ -381,7 +381,6 @@ class Matcher:
             trans = np.empty((ns, kmax, kmax), dtype=np.float32)
             uturn_mid = np.zeros((ns, kmax, kmax), dtype=bool)
             best = np.full(ns, np.inf)
-            rescued = 0
             for b0 in range(0, ns, _BLOCK):
                 b1 = min(b0 + _BLOCK, ns)
                 rd, um = self._route_distances(
@@ -393,22 +392,10 @@ class Matcher:
                     forced[b0:b1],
                     sigma,
                 )
-                # rescue: a step with no route within the bound is retried with a wider
-                # bound before it becomes a break (GPS jumps, detours the bound missed)
-                stuck = np.flatnonzero(~forced[b0:b1] & ~np.isfinite(rd).any(axis=(1, 2)))
-                if len(stuck) and cfg.rescue_slack_m > 0:
-                    st = stuck + b0
-                    wide = bound[st] + cfg.rescue_slack_m
-                    rd[stuck], um[stuck] = self._route_distances(
-                        CE[st], CO[st], CE[st + 1], CO[st + 1], wide, forced[st], sigma
-                    )
-                    bound[st] = wide
-                    rescued += int(np.isfinite(rd[stuck]).any(axis=(1, 2)).sum())
                 dev = np.abs(rd - gc[b0:b1, None, None])
                 best[b0:b1] = dev.min(axis=(1, 2))
                 trans[b0:b1] = dev
                 uturn_mid[b0:b1] = um
-            stats["rescued"] = rescued
             if cfg.beta is not None:
                 beta = float(cfg.beta)
             else:
@@ -423,11 +410,6 @@ class Matcher:
             # route afterwards, like a thinned fix) instead of breaking the segment twice
             stuck = np.flatnonzero(~forced & ~np.isfinite(best))
             out = self._outliers(stuck, kept, CE, CO, forced, hx, hy, ht, sigma)
-            if cfg.spike_max_dt_s > 0:
-                spk = _spikes(hx, hy, ht, forced, 4.0 * sigma, cfg.spike_max_dt_s)
-                # a stop's step and its neighbours are observed as a whole: not spikes
-                spk = spk[single[spk] & single[spk - 1] & single[spk + 1]]
-                out = np.union1d(out, spk)
             if not len(out):
                 break
             outliers_total += len(out)
@@ -468,89 +450,38 @@ class Matcher:
         fix_prob = np.full(m, np.nan)
         fix_prob[kept] = prob
         thinned = np.setdiff1d(np.flatnonzero(has), kept, assume_unique=True)
-        if cfg.smooth_along_route:
-            if len(thinned):
-                a = np.clip(np.searchsorted(kept, thinned) - 1, 0, nk - 1)
-                b = np.minimum(a + 1, nk - 1)
-                b = np.where(seg[b] == seg[a], b, a)
-                fix_seg[thinned] = seg[a]
-                fix_prob[thinned] = np.minimum(prob[a], prob[b])
-            mid_chosen = (
-                uturn_mid[np.arange(nk - 1), state[:-1], state[1:]]
-                if nk > 1
-                else np.zeros(0, dtype=bool)
-            )
-            offset = self._smooth_along_route(
-                np.flatnonzero(has),
-                kept,
-                ht,
-                seg,
-                mid_chosen,
-                route_pos,
-                routes,
-                ch_off,
-                t_s,
-                x,
-                y,
-                (c_edge, c_off, c_dist, first),
-                sigma,
-                (f_e, f_o, f_px, f_py, f_d),
-                dr,
-                odom,
-                along,
-            )
-            if offset is not None:
-                stats["can_clock_offset"] = offset
-        else:
-            if len(thinned):
-                # nearest candidate on the route between the kept neighbours, else stay
-                pick, prev = self._assign_thinned(
-                    thinned, kept, seg, route_pos, routes, c_edge, c_dist, first
-                )
-                fix_seg[thinned] = seg[prev]
-                fix_prob[thinned] = prob[prev]
-                got = pick >= 0
-                f, c = thinned[got], pick[got]
-                f_e[f], f_o[f], f_px[f], f_py[f], f_d[f] = (
-                    c_edge[c],
-                    c_off[c],
-                    c_px[c],
-                    c_py[c],
-                    c_dist[c],
-                )
-                f, src = thinned[~got], kept[prev[~got]]
-                f_e[f], f_o[f], f_px[f], f_py[f] = f_e[src], f_o[src], f_px[src], f_py[src]
-                f_d[f] = np.hypot(x[f] - f_px[f], y[f] - f_py[f])
-            # fixes placed by time along the route: the thinned ones, and with
-            # thin_centroid also the kept fixes of clusters (their step is the centroid)
-            place = np.union1d(thinned, kept[~single])
-            if len(place):
-                mid_chosen = (
-                    uturn_mid[np.arange(nk - 1), state[:-1], state[1:]]
-                    if nk > 1
-                    else np.zeros(0, dtype=bool)
-                )
-                st = (k_edge[ck], k_off[ck], k_px[ck], k_py[ck])
-                self._interpolate_thinned(
-                    place,
-                    ht,
-                    st,
-                    seg,
-                    route_pos,
-                    routes,
-                    ch_off,
-                    mid_chosen,
-                    t_s,
-                    x,
-                    y,
-                    prob,
-                    fix_prob,
-                    f_e,
-                    f_o,
-                    f_px,
-                    f_py,
-                    f_d,
-                )
+        if len(thinned):
+            a = np.clip(np.searchsorted(kept, thinned) - 1, 0, nk - 1)
+            b = np.minimum(a + 1, nk - 1)
+            b = np.where(seg[b] == seg[a], b, a)
+            fix_seg[thinned] = seg[a]
+            fix_prob[thinned] = np.minimum(prob[a], prob[b])
+        mid_chosen = (
+            uturn_mid[np.arange(nk - 1), state[:-1], state[1:]]
+            if nk > 1
+            else np.zeros(0, dtype=bool)
+        )
+        offset = self._smooth_along_route(
+            np.flatnonzero(has),
+            kept,
+            ht,
+            seg,
+            mid_chosen,
+            route_pos,
+            routes,
+            ch_off,
+            t_s,
+            x,
+            y,
+            (c_edge, c_off, c_dist, first),
+            sigma,
+            (f_e, f_o, f_px, f_py, f_d),
+            dr,
+            odom,
+            along,
+        )
+        if offset is not None:
+            stats["can_clock_offset"] = offset
         # prob: that the fix is on its edge = the route is right there (the posterior)
         # x its placement along the route is on this side of the edge's end nodes
         on = f_e >= 0
@@ -919,106 +850,6 @@ class Matcher:
         f_d[fixes] = np.hypot(x[fixes] - px, y[fixes] - py)
         return offset
 
-    def _assign_thinned(
-        self, thinned, kept, seg, route_pos, routes, c_edge, c_dist, first
-    ) -> tuple[np.ndarray, np.ndarray]:
-        """Each thinned fix's nearest candidate on the route between its kept
-        neighbours (-1: none there), and its previous kept step."""
-        j = np.searchsorted(kept, thinned) - 1  # previous kept step (>= 0: first is kept)
-        j = np.clip(j, 0, len(kept) - 1)
-        nk = len(kept)
-        pick = np.full(len(thinned), -1, dtype=np.int64)
-        for i, (f, a) in enumerate(zip(thinned.tolist(), j.tolist(), strict=True)):
-            s = int(seg[a])
-            b = a + 1 if a + 1 < nk and seg[a + 1] == s else a
-            piece = set(routes[s][route_pos[a] : route_pos[b] + 1])
-            bd = np.inf
-            for c in range(first[f], first[f + 1]):
-                if c_dist[c] < bd and int(c_edge[c]) in piece:
-                    bd = c_dist[c]
-                    pick[i] = c
-        return pick, j
-
-    def _interpolate_thinned(
-        self,
-        fixes,
-        ht,
-        st,
-        seg,
-        route_pos,
-        routes,
-        ch_off,
-        mid_chosen,
-        t_s,
-        x,
-        y,
-        prob,
-        fix_prob,
-        f_e,
-        f_o,
-        f_px,
-        f_py,
-        f_d,
-    ) -> None:
-        """Place ``fixes`` on the matched route by time (in place): between two steps
-        that moved along the route by constant-speed interpolation, between two steps
-        that stood still at the earlier step's position, before the first / after the
-        last step at that step's position; other intervals (a U-turn, a break, Δt = 0)
-        keep the placement they have. ``ht``: step times; ``st``: the steps' chosen
-        (edge, offset, x, y)."""
-        cfg = self.config
-        nk = len(ht)
-        st_e, st_o, st_px, st_py = st
-        a_raw = np.searchsorted(ht, t_s[fixes], side="right") - 1
-        edge_case = np.flatnonzero((a_raw < 0) | (a_raw >= nk - 1))
-        if len(edge_case):  # before the first or after the last step: stay there
-            f = fixes[edge_case]
-            j = np.clip(a_raw[edge_case], 0, nk - 1)
-            f_e[f], f_o[f], f_px[f], f_py[f] = st_e[j], st_o[j], st_px[j], st_py[j]
-            f_d[f] = np.hypot(x[f] - f_px[f], y[f] - f_py[f])
-            fix_prob[f] = prob[j]
-        if nk < 2:
-            return
-        allr = np.concatenate([np.asarray(r, dtype=np.int64) for r in routes])
-        base = np.zeros(len(routes), dtype=np.int64)
-        np.cumsum([len(r) for r in routes[:-1]], out=base[1:])
-        cum = np.zeros(len(allr) + 1)
-        np.cumsum(self.edge_len[allr], out=cum[1:])
-        ridx = base[seg] + route_pos
-        s_k = cum[ridx] + ch_off
-        a = np.clip(a_raw, 0, nk - 2)
-        b = a + 1
-        ta = ht[a]
-        dtk = ht[b] - ta
-        ds = s_k[b] - s_k[a]
-        with np.errstate(divide="ignore", invalid="ignore"):
-            speed = ds / dtk
-            frac = np.clip((t_s[fixes] - ta) / dtk, 0.0, 1.0)
-        base_ok = (a_raw >= 0) & (a_raw <= nk - 2) & (seg[b] == seg[a]) & ~mid_chosen[a]
-        base_ok &= dtk > 0
-        moving = base_ok & (ds >= 0) & (speed >= cfg.interpolate_min_speed_mps)
-        # standing still between the two steps: stay at the earlier step's position
-        still = np.flatnonzero(base_ok & ~moving)
-        if len(still):
-            f, j = fixes[still], a[still]
-            f_e[f], f_o[f], f_px[f], f_py[f] = st_e[j], st_o[j], st_px[j], st_py[j]
-            f_d[f] = np.hypot(x[f] - f_px[f], y[f] - f_py[f])
-            fix_prob[f] = prob[j]
-        if not moving.any():
-            return
-        a, b, f, frac = a[moving], b[moving], fixes[moving], frac[moving]
-        s_f = s_k[a] + ds[moving] * frac
-        k = np.clip(np.searchsorted(cum, s_f, side="right") - 1, ridx[a], ridx[b])
-        e = allr[k]
-        off = np.clip(s_f - cum[k], 0.0, self.edge_len[e])
-        px, py, _ = self.graph.interpolate(e, off)
-        f_e[f] = e
-        f_o[f] = off
-        f_px[f] = px
-        f_py[f] = py
-        f_d[f] = np.hypot(x[f] - px, y[f] - py)
-        fix_prob[f] = np.minimum(prob[a], prob[b])
-
     def _matched_frame(
         self, trace, n, ts_us, vidx, f_e, f_o, f_px, f_py, f_d, fix_seg, fix_prob
     ) -> pd.DataFrame:
@@ -1244,31 +1075,6 @@ def _fix_spikes(t, x, y, min_dev: float, max_dt: float) -> np.ndarray:
         x[1:-1] - (x[:-2] + f * (x[2:] - x[:-2])), y[1:-1] - (y[:-2] + f * (y[2:] - y[:-2]))
     )
     ok = (dev > min_dev) & (d0 < np.minimum(d1, d2)) & (span <= max_dt)
-    return np.flatnonzero(ok) + 1
-
-
-def _spikes(hx, hy, ht, forced, min_leg: float, max_dt: float) -> np.ndarray:
-    """HMM steps that are GPS spikes: both legs to the neighbouring steps longer than
-    ``min_leg``, the legs within 45° of each other (out and back), and the neighbours
-    less than ``max_dt`` seconds apart: no car drives out and back that far that fast,
-    while a multipath jump next to another road is reachable and so is not caught by
-    the unreachable-step rule."""
-    n = len(hx)
-    if n < 3:
-        return np.zeros(0, dtype=np.int64)
-    ax, ay = hx[:-2] - hx[1:-1], hy[:-2] - hy[1:-1]
-    bx, by = hx[2:] - hx[1:-1], hy[2:] - hy[1:-1]
-    d1 = np.hypot(ax, ay)
-    d2 = np.hypot(bx, by)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        cos = (ax * bx + ay * by) / (d1 * d2)
-    ok = (
-        (np.minimum(d1, d2) > min_leg)
-        & (cos > math.cos(math.radians(45.0)))
-        & (ht[2:] - ht[:-2] <= max_dt)
-        & ~forced[:-1]
-        & ~forced[1:]
-    )
     return np.flatnonzero(ok) + 1
 
 
