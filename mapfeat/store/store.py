@@ -26,6 +26,7 @@ import functools
 import hashlib
 import json
 import os
+import shutil
 import socket
 import time
 import uuid
@@ -52,10 +53,23 @@ from mapfeat.store.layout import (
 )
 from mapfeat.store.schemas import conform, load_schema, schema_version
 
-__all__ = ["Store", "fingerprint", "file_info", "code_version", "MANIFEST_KEY"]
+__all__ = [
+    "Store",
+    "fingerprint",
+    "file_info",
+    "code_version",
+    "MANIFEST_KEY",
+    "CONTENT_KEY",
+    "QUARANTINE_PREFIX",
+]
 
 #: Parquet footer key holding a partition's manifest (JSON).
 MANIFEST_KEY = b"mapfeat.manifest"
+#: Key of the sidecar manifest holding the data file's ``{"sha256", "size"}`` (the footer
+#: cannot hold a hash of the file it is part of, so only the sidecar has it).
+CONTENT_KEY = "content"
+#: ``errors`` stage of a quarantined (damaged) partition: ``quarantine_<table>``.
+QUARANTINE_PREFIX = "quarantine_"
 #: Relative root: layout helpers applied to it give a partition's key inside the store.
 _REL = PurePosixPath()
 
@@ -256,9 +270,11 @@ class Store:
         write of the partition removes it. A worker killed between renaming the data
         file into place and writing the sidecar leaves the sidecar missing or describing
         the previous write; it is written again from the data file's footer (the
-        authoritative copy). Batch jobs call this for every drive when all their workers
-        are gone, so that a finished job leaves neither behind, even for a drive that
-        was not written again (current, or failed).
+        authoritative copy) with the file's content hash, but only when the file reads
+        back cleanly (page checksums), so that a damaged file is never blessed with a
+        fresh hash. Batch jobs call this for every drive when all their workers are
+        gone, so that a finished job leaves neither behind, even for a drive that was
+        not written again (current, or failed).
         """
         key = self._key(table, drive_id)
         if self.remote is not None:
@@ -271,19 +287,15 @@ class Store:
             return  # no data file (or not readable: readers will say so)
         if not raw:
             return
-        text = raw.decode() + "\n"
+        side = self.sidecar(table, drive_id)
+        if side is not None and _without_content(side) == json.loads(raw):
+            return  # describes this write (whether the bytes still match is verify's job)
         try:
-            if self.remote is not None:
-                man = str(PurePosixPath(key).with_name(MANIFEST_FILE))
-                with self.remote.open_input(man) as fh:
-                    side = fh.read().decode()
-            else:
-                side = (partition_dir(self.root, table, drive_id) / MANIFEST_FILE).read_text()
-            if side == text:
-                return
-        except (OSError, UnicodeDecodeError):
-            pass  # missing or unreadable: write it
-        self._write_sidecar(table, drive_id, text)
+            data = self._read_bytes(table, drive_id)
+            pq.read_table(pa.BufferReader(data), page_checksum_verification=True)
+        except (OSError, pa.ArrowException):
+            return  # damaged: leave it to verify / a rewrite, never hash it as good
+        self._write_sidecar(table, drive_id, _sidecar_text(raw.decode(), data))
 
     def drive_ids(self, table: str) -> list[str]:
         """Drives that have a partition in ``table`` (sorted; strings, never ints).
@@ -351,9 +363,9 @@ class Store:
         try:
             if self.remote is not None:
                 with self.remote.open_input(key) as fh:
-                    tbl = pq.read_table(fh, columns=columns)
+                    tbl = pq.read_table(fh, columns=columns, page_checksum_verification=True)
             else:
-                tbl = pq.read_table(path, columns=columns)
+                tbl = pq.read_table(path, columns=columns, page_checksum_verification=True)
         except (OSError, pa.ArrowException) as exc:
             raise StoreError(f"{path}: unreadable partition: {exc}") from None
         schema = load_schema(table)
@@ -373,6 +385,160 @@ class Store:
             path = self.path(table, drive_id)
             raise StoreError(f"{path}: unreadable partition: {exc}") from None
         return json.loads(raw) if raw else {}
+
+    def sidecar(self, table: str, drive_id: str) -> dict | None:
+        """The partition's ``_manifest.json``: the footer's manifest plus ``content``
+        (``sha256`` and ``size`` of the data file); ``None`` when missing or unreadable."""
+        try:
+            if self.remote is not None:
+                man = str(PurePosixPath(self._key(table, drive_id)).with_name(MANIFEST_FILE))
+                with self.remote.open_input(man) as fh:
+                    text = fh.read().decode()
+            else:
+                text = (partition_dir(self.root, table, drive_id) / MANIFEST_FILE).read_text()
+            out = json.loads(text)
+        except (OSError, UnicodeDecodeError, ValueError):
+            return None
+        return out if isinstance(out, dict) else None
+
+    def _read_bytes(self, table: str, drive_id: str) -> bytes:
+        if self.remote is not None:
+            with self.remote.open_input(self._key(table, drive_id)) as fh:
+                return fh.read()
+        return Path(self.path(table, drive_id)).read_bytes()
+
+    def _inspect(self, table: str, drive_id: str, deep: bool) -> tuple[str | None, str]:
+        """``(problem or None, sha256 of the file)`` of an existing partition."""
+        try:
+            data = self._read_bytes(table, drive_id)
+        except OSError as exc:
+            return f"cannot read: {exc.strerror or exc}", ""
+        digest = hashlib.sha256(data).hexdigest()
+        try:
+            meta = pq.read_metadata(pa.BufferReader(data))
+            raw = (meta.schema.to_arrow_schema().metadata or {}).get(MANIFEST_KEY)
+            footer = json.loads(raw) if raw else {}
+        except (OSError, pa.ArrowException, ValueError) as exc:
+            return f"unreadable footer: {_first_line(exc)}", digest
+        if footer.get("rows") is not None and footer["rows"] != meta.num_rows:
+            return f"{meta.num_rows} rows, its manifest says {footer['rows']}", digest
+        side = self.sidecar(table, drive_id)
+        hashed = side is not None and CONTENT_KEY in side and _without_content(side) == footer
+        if hashed:
+            want = side[CONTENT_KEY]
+            if want.get("sha256") != digest or want.get("size") != len(data):
+                return (
+                    f"content hash mismatch (sha256 {digest[:12]}…, manifest says "
+                    f"{str(want.get('sha256'))[:12]}…)",
+                    digest,
+                )
+        if deep or not hashed:  # no trusted hash: decode every page against its CRC
+            try:
+                pq.read_table(pa.BufferReader(data), page_checksum_verification=True)
+            except (OSError, pa.ArrowException) as exc:
+                return f"bad data page: {_first_line(exc)}", digest
+        return None, digest
+
+    def check(self, table: str, drive_id: str, *, deep: bool = False) -> str | None:
+        """What is wrong with one partition's data file, or ``None`` when it is whole.
+
+        Parameters
+        ----------
+        table, drive_id
+            The partition (it must exist).
+        deep
+            Also decode every page against its CRC-32 even when the sidecar holds a
+            content hash (the default then only compares the file's SHA-256 with it).
+
+        Returns
+        -------
+        str or None
+            A one-line cause: unreadable footer (truncated), row count differing from
+            the manifest, content hash mismatch, or a data page failing its checksum.
+        """
+        return self._inspect(table, drive_id, deep)[0]
+
+    def input_fingerprint(self, table: str, drive_id: str) -> str | None:
+        """What a derived partition records of this input partition (``None``: absent).
+
+        The manifest's fingerprint; for a partition written without one (by another
+        tool), ``content:sha256:<hex>`` of its bytes, so that any rewrite changes it.
+
+        Raises
+        ------
+        StoreError
+            The partition is damaged (see :meth:`check`): nothing may be derived from it.
+        """
+        try:
+            man = self.manifest(table, drive_id)
+        except StoreError as exc:
+            raise StoreError(f"{table}/drive_id={drive_id}: damaged partition: {exc}") from None
+        if man is None:
+            return None
+        problem, digest = self._inspect(table, drive_id, deep=False)
+        if problem:
+            raise StoreError(
+                f"{table}/drive_id={drive_id}: damaged partition: {problem} "
+                "(`mapfeat verify` lists it; `mapfeat ingest --force` rewrites inputs)"
+            )
+        return man.get("fingerprint") or f"content:sha256:{digest}"
+
+    def stale_inputs(self, table: str, drive_id: str) -> list[str]:
+        """Input tables of a derived partition that are gone, damaged or changed since it
+        was written (its manifest's ``inputs`` that name a table, compared with
+        :meth:`input_fingerprint`); empty when it is up to date with its inputs."""
+        man = self.manifest(table, drive_id) or {}
+        inputs = man.get("inputs")
+        if not isinstance(inputs, dict):
+            return []
+        out = []
+        for up, recorded in sorted(inputs.items()):
+            if up not in _SORT_KEYS or up == "errors" or recorded is None:
+                continue  # not a table, or not read (e.g. CAN without odometry)
+            try:
+                now = self.input_fingerprint(up, drive_id)
+            except StoreError:
+                out.append(f"{up} (damaged)")
+                continue
+            if now is None:
+                out.append(f"{up} (gone)")
+            elif now != recorded:
+                out.append(f"{up} (changed)")
+        return out
+
+    def remove(self, table: str, drive_id: str) -> bool:
+        """Delete one drive's partition of ``table`` (data file first, so readers see
+        the drive gone at once); ``True`` when there was one."""
+        key = self._key(table, drive_id)
+        if self.remote is not None:
+            had = self._remote.delete(key)
+            self._remote.delete(str(PurePosixPath(key).with_name(MANIFEST_FILE)))
+            self._remote.rmdir_if_empty(str(PurePosixPath(key).parent))
+            return had
+        pdir = partition_dir(self.root, table, drive_id)
+        try:
+            (pdir / DATA_FILE).unlink()
+            had = True
+        except FileNotFoundError:
+            had = False
+        shutil.rmtree(pdir, ignore_errors=True)
+        return had
+
+    def quarantine(self, table: str, drive_id: str, reason: str) -> None:
+        """Record a damaged partition in ``errors`` (stage ``quarantine_<table>``): the
+        views leave it out until it is written again (which lifts the quarantine)."""
+        self.record_error(QUARANTINE_PREFIX + table, drive_id, reason)
+
+    def quarantined(self) -> dict[tuple[str, str], str]:
+        """Quarantined partitions: ``{(table, drive_id): reason}``."""
+        errs = self.errors()
+        out = {}
+        for stage, drive, reason in zip(
+            errs["stage"], errs["drive_id"], errs["reason"], strict=True
+        ):
+            if stage.startswith(QUARANTINE_PREFIX):
+                out[(stage[len(QUARANTINE_PREFIX) :], drive)] = reason
+        return out
 
     def _footer_manifest(self, table: str, drive_id: str) -> bytes | None:
         """The manifest text in the data file's footer (``None``: none there); raises
@@ -448,6 +614,8 @@ class Store:
             schema_version=schema_version(table),
             code_version=code_version(),
             written_at=dt.datetime.now(dt.UTC).isoformat(timespec="seconds"),
+            # pairs the sidecar with exactly this file (two writes in one second differ)
+            write_id=uuid.uuid4().hex,
         )
         full.setdefault("fingerprint", None)
         try:
@@ -455,17 +623,22 @@ class Store:
         except (TypeError, ValueError) as exc:
             raise StoreError(f"{where}: manifest is not JSON-serialisable: {exc}") from None
         tbl = tbl.replace_schema_metadata({**tbl.schema.metadata, MANIFEST_KEY: text})
+        try:
+            data = _parquet_bytes(tbl)
+        except OSError as exc:
+            raise StoreError(f"{where}: write failed: {exc.strerror or exc}") from None
         if self.remote is not None:
             key = self._key(table, drive_id)
-            self._remote.write_atomic(key, functools.partial(_write_parquet, tbl))
+            self._remote.write_atomic(key, lambda out: out.write(data))
             final = self.remote.uri_of(key)
         else:
             final = partition_dir(self.root, table, drive_id) / DATA_FILE
-            self._atomic_parquet(tbl, final)
+            self._atomic_parquet(data, final)
         try:
-            self._write_sidecar(table, drive_id, text + "\n")
+            self._write_sidecar(table, drive_id, _sidecar_text(text, data))
         except (OSError, StoreError):
-            pass  # the footer copy is authoritative; the sidecar is a convenience
+            pass  # the footer is authoritative; without a sidecar, verify reads the pages
+        self.clear_error(QUARANTINE_PREFIX + table, drive_id)  # a fresh write is whole
         return final
 
     @staticmethod
@@ -492,8 +665,8 @@ class Store:
             return _pandas_to_arrow(df, where)
         return tbl.add_column(0, "drive_id", pa.array([drive_id] * tbl.num_rows, pa.string()))
 
-    def _atomic_parquet(self, tbl: pa.Table, final: Path) -> None:
-        """Write ``tbl`` to ``final`` via a hidden temp file; undo created dirs on failure."""
+    def _atomic_parquet(self, data: bytes, final: Path) -> None:
+        """Write ``data`` to ``final`` via a hidden temp file; undo created dirs on failure."""
         created: list[Path] = []
         d = final.parent
         while not d.exists():
@@ -505,13 +678,7 @@ class Store:
         try:
             final.parent.mkdir(parents=True, exist_ok=True)
             with open(tmp, "wb") as fh:
-                pq.write_table(
-                    tbl,
-                    fh,
-                    compression="zstd",
-                    store_schema=True,
-                    write_statistics=True,
-                )
+                fh.write(data)
                 fh.flush()
                 os.fsync(fh.fileno())
             os.replace(tmp, final)
@@ -537,9 +704,16 @@ class Store:
         return fingerprint(inputs)
 
     def is_current(self, table: str, drive_id: str, fingerprint: str) -> bool:
-        """Whether the drive's partition exists and was written from ``fingerprint``."""
-        man = self.manifest(table, drive_id)
-        return bool(man) and fingerprint is not None and man.get("fingerprint") == fingerprint
+        """Whether the drive's partition exists, was written from ``fingerprint`` and is
+        whole (:meth:`check`): a damaged partition is never current, so the job that
+        wrote it writes it again."""
+        try:
+            man = self.manifest(table, drive_id)
+        except StoreError:
+            return False  # unreadable (truncated): rewrite it
+        if not (man and fingerprint is not None and man.get("fingerprint") == fingerprint):
+            return False
+        return self.check(table, drive_id) is None
 
     # ---------------------------------------------------------------------------- errors
     def _error_path(self, stage: str, drive_id: str, root: Path | None = None) -> Path:
@@ -567,9 +741,10 @@ class Store:
         tbl = conform("errors", _pandas_to_arrow(df, "errors"), where=f"errors/{stage}/{drive_id}")
         if self.remote is not None:
             key = self._error_path(stage, drive_id, _REL).as_posix()
-            self._remote.write_atomic(key, functools.partial(_write_parquet, tbl))
+            data = _parquet_bytes(tbl)
+            self._remote.write_atomic(key, lambda out: out.write(data))
             return
-        self._atomic_parquet(tbl, self._error_path(stage, drive_id))
+        self._atomic_parquet(_parquet_bytes(tbl), self._error_path(stage, drive_id))
 
     def clear_error(self, stage: str, drive_id: str) -> None:
         """Remove the recorded failure of ``stage`` for one drive (no-op when none)."""
@@ -601,8 +776,11 @@ class Store:
                 parts = PurePosixPath(key).parts
                 if not parts[-3].startswith("stage=") or (want and parts[-3] != want):
                     continue
-                with self._remote.open_input(key) as fh:
-                    tbls.append(pq.read_table(fh, schema=schema))
+                try:
+                    with self._remote.open_input(key) as fh:
+                        tbls.append(pq.read_table(fh, schema=schema))
+                except (OSError, pa.ArrowException):
+                    continue  # a damaged error record must not hide the others
             if not tbls:
                 return _to_pandas(schema.empty_table(), schema)
             return _to_pandas(pa.concat_tables(tbls), schema)
@@ -610,12 +788,49 @@ class Store:
         files = sorted(root.glob(f"stage={validate_stage(stage) if stage else '*'}/*/{DATA_FILE}"))
         if not files:
             return _to_pandas(schema.empty_table(), schema)
-        tbl = pa.concat_tables([pq.read_table(f, schema=schema) for f in files])
-        return _to_pandas(tbl, schema)
+        tbls = []
+        for f in files:
+            try:
+                tbls.append(pq.read_table(f, schema=schema))
+            except (OSError, pa.ArrowException):
+                continue  # a damaged error record must not hide the others
+        if not tbls:
+            return _to_pandas(schema.empty_table(), schema)
+        return _to_pandas(pa.concat_tables(tbls), schema)
 
 
-def _write_parquet(tbl: pa.Table, sink) -> None:
-    pq.write_table(tbl, sink, compression="zstd", store_schema=True, write_statistics=True)
+def _parquet_bytes(tbl: pa.Table) -> bytes:
+    """The Parquet file of ``tbl``: zstd, statistics, and a CRC-32 on every page, so that
+    a flipped bit in a data page fails the read (pyarrow and DuckDB check them)."""
+    buf = pa.BufferOutputStream()
+    pq.write_table(
+        tbl,
+        buf,
+        compression="zstd",
+        store_schema=True,
+        write_statistics=True,
+        write_page_checksum=True,
+    )
+    return buf.getvalue().to_pybytes()
+
+
+def _first_line(exc: BaseException) -> str:
+    return (str(exc).strip().splitlines() or [type(exc).__name__])[0]
+
+
+def _content(data: bytes) -> dict:
+    return {"sha256": hashlib.sha256(data).hexdigest(), "size": len(data)}
+
+
+def _sidecar_text(footer_text: str, data: bytes) -> str:
+    """The sidecar: the footer's manifest plus the data file's content hash."""
+    man = json.loads(footer_text)
+    man[CONTENT_KEY] = _content(data)
+    return json.dumps(man, sort_keys=True, indent=1) + "\n"
+
+
+def _without_content(man: dict) -> dict:
+    return {k: v for k, v in man.items() if k != CONTENT_KEY}
 
 
 def _pandas_to_arrow(df: pd.DataFrame, where: str) -> pa.Table:
