@@ -7,7 +7,7 @@ import sys
 
 __all__ = ["HELP", "add_arguments", "run"]
 
-HELP = "train a driving model from the store's samples and frames (SPEC §7)"
+HELP = "train a driving model from the store's samples and frames"
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -19,7 +19,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--out", required=True, help="run folder to write")
     parser.add_argument(
-        "--resume", action="store_true", help="continue the run in --out from its last checkpoint"
+        "--resume",
+        action="store_true",
+        help="continue the run in --out from its last checkpoint (a run killed before its "
+        "first checkpoint starts afresh, with its own config.toml when --config is not given)",
     )
     parser.add_argument("--epochs", type=int, help="total epochs (overrides trainer.epochs)")
     parser.add_argument(

@@ -9,9 +9,12 @@ A run folder (``--out RUN``) holds everything evaluation needs:
 - ``log.jsonl``: one JSON object a line (``event`` = ``start``, ``step``, ``epoch``);
 - ``checkpoints/epoch_XXX.pt``: state dicts only (``torch.load(weights_only=True)``).
 
-Every file is written to a temporary name and renamed. A fresh run whose training fails
-before its first checkpoint leaves no folder behind; after that, ``--resume`` continues
-from the last complete epoch (the data order of epoch e is seeded by ``seed`` and e, so
+Every file is written to a temporary name and renamed. A fresh run first marks its folder
+(``.mapfeat-output.json``, see :mod:`mapfeat._outdir`) and writes ``config.toml``. One whose
+training fails before its first checkpoint leaves no folder behind; one killed before it
+leaves a folder that a plain re-run or ``--resume`` (with no ``--config``: the folder's own)
+starts afresh. After the first checkpoint, ``--resume`` continues from the last complete
+epoch (the data order of epoch e is seeded by ``seed`` and e, so
 a resumed run sees the same batches as an uninterrupted one).
 """
 
@@ -20,7 +23,6 @@ from __future__ import annotations
 import json
 import math
 import os
-import shutil
 import sys
 import time
 from collections.abc import Sequence
@@ -29,7 +31,8 @@ from typing import Any
 
 import numpy as np
 
-from mapfeat.errors import ConfigError, InputError, StoreError
+from mapfeat._outdir import check_output_dir, claim_output_dir, read_marker, release_output_dir
+from mapfeat.errors import CheckpointError, ConfigError, InputError, StoreError
 from mapfeat.train.config import TrainConfig, dump_config, load_config
 
 __all__ = [
@@ -43,6 +46,10 @@ __all__ = [
 ]
 
 _RUN_VERSION = 1
+#: What a run folder holds; a folder with only these and our marker, but no checkpoint
+#: yet (a run killed early), may be started afresh.
+_RUN_ENTRIES = ("config.toml", "run.json", "split.json", "norm.json", "log.jsonl", "checkpoints")
+_RUN_WHAT = "mapfeat run folder"
 
 
 def checkpoint_path(run_dir: str | Path, epoch: int) -> Path:
@@ -69,8 +76,77 @@ def _read_json(path: Path) -> Any:
         return json.loads(path.read_text(encoding="utf-8"))
     except FileNotFoundError:
         raise InputError(f"{path}: missing (not a complete training run)") from None
-    except json.JSONDecodeError as exc:
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
         raise InputError(f"{path}: not valid JSON: {exc}") from None
+    except OSError as exc:
+        raise InputError(f"{path}: unreadable: {exc.strerror or exc}") from None
+
+
+def _finite(v: Any) -> bool:
+    return isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
+
+
+def _read_norm(path: Path) -> dict:
+    """``norm.json``, checked: a finite mean and a positive finite std per target."""
+    norm = _read_json(path)
+    for name in ("steering_deg", "speed_kmh"):
+        v = norm.get(name) if isinstance(norm, dict) else None
+        if not (isinstance(v, dict) and _finite(v.get("mean")) and _finite(v.get("std"))):
+            raise CheckpointError(
+                f"{path}: not a normalisation file: needs {name!r} with a finite mean and std"
+            )
+        if v["std"] <= 0:
+            raise CheckpointError(f"{path}: {name} std must be positive, got {v['std']}")
+    return norm
+
+
+def _read_split(path: Path) -> dict[str, list[str]]:
+    """``split.json``, checked: train/val/test lists of drive ids."""
+    split = _read_json(path)
+    ok = isinstance(split, dict) and all(
+        isinstance(split.get(k), list) and all(isinstance(d, str) for d in split[k])
+        for k in ("train", "val", "test")
+    )
+    if not ok:
+        raise CheckpointError(f"{path}: not a split file: needs train, val and test drive-id lists")
+    return split
+
+
+def _load_checkpoint(path: Path, dev) -> dict:
+    """A checkpoint's state dicts, or a one-line CheckpointError.
+
+    Only tensors and plain containers are unpickled (``weights_only=True``); a file that
+    is truncated, corrupt or holds anything else is refused as such.
+    """
+    import torch
+
+    try:
+        state = torch.load(path, map_location=dev, weights_only=True)
+    except FileNotFoundError:
+        raise CheckpointError(f"{path}: checkpoint not found") from None
+    except Exception as exc:  # torch's own text would advise unpickling arbitrary code
+        raise CheckpointError(
+            f"{path}: not a readable mapfeat checkpoint ({type(exc).__name__}: truncated, "
+            "corrupt, or holding more than tensors); train again or resume from another epoch"
+        ) from None
+    if not (
+        isinstance(state, dict)
+        and isinstance(state.get("model"), dict)
+        and isinstance(state.get("global_step"), int)
+    ):
+        raise CheckpointError(f"{path}: not a mapfeat checkpoint (no model state or step)")
+    return state
+
+
+def _load_state(module, state: Any, path: Path, part: str) -> None:
+    """``module.load_state_dict(state)`` with a one-line error on a mismatch."""
+    try:
+        module.load_state_dict(state)
+    except Exception as exc:  # missing/unexpected keys, shape mismatch, not a dict
+        first = " ".join(str(exc).split())[:200]
+        raise CheckpointError(
+            f"{path}: {part} state does not fit the run's config.toml: {first}"
+        ) from None
 
 
 def _device(name: str):
@@ -251,12 +327,17 @@ def train(
     from mapfeat.train.objective import Objective
 
     out = Path(out)
-    have_ckpt = resume and latest_checkpoint(out) is not None
-    if config is None and not have_ckpt:
-        raise ConfigError("a config is needed to start a run (--config FILE)")
+    last = latest_checkpoint(out) if out.is_dir() else None
+    have_ckpt = resume and last is not None
+    if last is not None and not resume:
+        raise InputError(f"{out}: run folder exists and is not empty (use --resume or a new --out)")
+    if not have_ckpt:  # a fresh start: refuse now, before any slow work, what is not ours
+        check_output_dir(out, "train", what=_RUN_WHAT)
     cfg = None
     if config is not None:
         cfg = config if isinstance(config, TrainConfig) else load_config(config)
+    elif not have_ckpt:
+        cfg = _restart_config(out, resume)
     if have_ckpt:
         run_cfg = load_config(out / "config.toml")
         if cfg is not None and _comparable(cfg) != _comparable(run_cfg):
@@ -265,8 +346,6 @@ def train(
                 "may change on --resume)"
             )
         cfg = run_cfg if cfg is None else run_cfg.replace({"trainer.epochs": cfg.trainer.epochs})
-    elif out.exists() and (not out.is_dir() or any(out.iterdir())):
-        raise InputError(f"{out}: run folder exists and is not empty (use --resume or a new --out)")
     overrides: dict[str, Any] = {}
     if epochs is not None:
         overrides["trainer.epochs"] = int(epochs)
@@ -286,8 +365,8 @@ def train(
     ids = check_store(con, cfg, where=str(store_path or "store"))
     renderer, gdir = _renderer(cfg, cfg.data.graph or None)
     if have_ckpt:
-        split = _read_json(out / "split.json")
-        norm = _read_json(out / "norm.json")
+        split = _read_split(out / "split.json")
+        norm = _read_norm(out / "norm.json")
     else:
         split = split_drives(ids, cfg.split)
         norm = None
@@ -322,15 +401,18 @@ def train(
     fresh = not have_ckpt
     if have_ckpt:
         epoch_done, path = latest_checkpoint(out)
-        state = torch.load(path, map_location=dev, weights_only=True)
-        model.load_state_dict(state["model"])
-        opt_g.load_state_dict(state["opt_g"])
+        state = _load_checkpoint(path, dev)
+        _load_state(model, state["model"], path, "model")
+        _load_state(opt_g, state.get("opt_g"), path, "optimiser")
         if disc is not None:
-            disc.load_state_dict(state["disc"])
-            opt_d.load_state_dict(state["opt_d"])
+            _load_state(disc, state.get("disc"), path, "discriminator")
+            _load_state(opt_d, state.get("opt_d"), path, "discriminator optimiser")
         start_epoch, global_step = epoch_done + 1, int(state["global_step"])
     else:
-        out.mkdir(parents=True, exist_ok=True)
+        # marker first, then the config: a run killed before its first checkpoint can be
+        # restarted (plainly, or with --resume and no --config)
+        created = not out.exists()
+        run_id = claim_output_dir(out, "train", entries=_RUN_ENTRIES, what=_RUN_WHAT)
         (out / "checkpoints").mkdir(exist_ok=True)
 
     try:
@@ -441,10 +523,25 @@ def train(
                 **summary,
             )
     except BaseException:
-        if fresh:
-            shutil.rmtree(out, ignore_errors=True)
+        if fresh:  # only what this run wrote (its marker proves it)
+            release_output_dir(out, "train", run_id, remove_dir=created)
         raise
     return out
+
+
+def _restart_config(out: Path, resume: bool) -> TrainConfig:
+    """The config of a run in ``out`` killed before its first checkpoint (for --resume)."""
+    marker = read_marker(out) if out.is_dir() else None
+    if resume and marker is not None and marker["kind"] == "train":
+        if (out / "config.toml").is_file():
+            print(
+                f"mapfeat train: {out} has no checkpoint yet; starting it afresh with its "
+                "config.toml",
+                file=sys.stderr,
+            )
+            return load_config(out / "config.toml")
+    where = f"{out} has no checkpoint and no config.toml; " if resume else ""
+    raise ConfigError(f"{where}a config is needed to start a run (--config FILE)")
 
 
 def _validate(model, ds, norm: dict, dev) -> dict[str, float]:
@@ -497,7 +594,6 @@ def load_run(
     norm
         Target normalisation.
     """
-    import torch
 
     from mapfeat.train.model import DrivingModel
 
@@ -505,9 +601,11 @@ def load_run(
     if not run.is_dir():
         raise InputError(f"{run}: run folder not found")
     cfg = load_config(run / "config.toml")
-    split = _read_json(run / "split.json")
-    norm = _read_json(run / "norm.json")
+    split = _read_split(run / "split.json")
+    norm = _read_norm(run / "norm.json")
     info = _read_json(run / "run.json")
+    if not isinstance(info, dict):
+        raise CheckpointError(f"{run / 'run.json'}: not a run description (a JSON object)")
     if epoch is None:
         last = latest_checkpoint(run)
         if last is None:
@@ -518,9 +616,9 @@ def load_run(
         if not path.is_file():
             raise InputError(f"{path}: checkpoint not found")
     dev = _device(device)
-    state = torch.load(path, map_location=dev, weights_only=True)
+    state = _load_checkpoint(path, dev)
     model = DrivingModel(cfg)
-    model.load_state_dict(state["model"])
+    _load_state(model, state["model"], path, "model")
     model.to(dev).eval()
     model.config, model.norm, model.split, model.run_info = cfg, norm, split, info
     return model, cfg, split, norm
