@@ -1,4 +1,4 @@
-"""The checked-in Arrow schemas of the store's tables (``data/schemas/<table>.json``).
+"""The Arrow schemas of the store's tables (``mapfeat/schemas/<table>.json``, bundled).
 
 A schema file is JSON::
 
@@ -42,13 +42,12 @@ __all__ = [
 
 
 def _schema_dir() -> Path:
-    pkg = Path(mapfeat.__file__).resolve().parent
-    checkout = pkg.parent / "data" / "schemas"  # the repository (editable install)
-    bundled = pkg / "data" / "schemas"  # a wheel that bundles the files in the package
-    return checkout if checkout.is_dir() or not bundled.is_dir() else bundled
+    # Bundled in the package, so a wheel works; the repository's data/schemas/ is the
+    # user-facing copy, kept identical by a test.
+    return Path(mapfeat.__file__).resolve().parent / "schemas"
 
 
-#: Folder of the checked-in schema files (``data/schemas/`` of the checkout).
+#: Folder of the schema files bundled with the package (``mapfeat/schemas/``).
 SCHEMA_DIR: Path = _schema_dir()
 
 #: The store's tables, in the order views are created.
