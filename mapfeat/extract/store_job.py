@@ -20,6 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
+from mapfeat._codehash import stage_code
 from mapfeat.errors import ExtractError, InputError
 from mapfeat.extract.config import ExtractConfig
 
@@ -27,7 +28,6 @@ __all__ = ["extract_store", "fleet_samples", "fleet_edge_speeds", "STAGE"]
 
 #: Stage name of this job in the store's ``errors`` table.
 STAGE = "extract"
-_FEATURE_CODE = "features-v1"
 
 
 def _part_fp(store, table: str, drive_id: str) -> str | None:
@@ -173,15 +173,13 @@ def _make_state(
 
 
 def _inputs(store, drive_id: str, state: dict) -> dict:
-    from mapfeat.store import code_version
-
     inputs = {
         "matched": _part_fp(store, "matched", drive_id),
         "route": _part_fp(store, "route", drive_id),
         "can": _part_fp(store, "can", drive_id),
         "graph": state["graph_info"],
         "params": state["config"].to_dict(),
-        "code": [_FEATURE_CODE, code_version()],
+        "code": stage_code("extract"),
     }
     if state["config"].free_flow == "fleet":
         inputs["fleet"] = state["fleet_fp"]

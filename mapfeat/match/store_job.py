@@ -13,20 +13,15 @@ import functools
 import os
 from pathlib import Path
 
+from mapfeat._codehash import stage_code
 from mapfeat.errors import InputError, MatchError
 from mapfeat.graph.folder import graph_digest
 from mapfeat.match.config import MatchConfig
 
-__all__ = ["match_store", "STAGE", "MATCH_CODE"]
+__all__ = ["match_store", "STAGE"]
 
 #: Stage name of this job in the store's ``errors`` table.
 STAGE = "match"
-#: Version of the matcher's output semantics, part of every fingerprint.
-MATCH_CODE = "match-v8"
-# v2: stop model, along-route placement; v3: lone jumps at every rate; v4: dead reckoning
-# from the drive's CAN; v5: the CAN clock's offset estimated; v6: the odometer's noise per
-# second, not per step; v7: prob is that of the fix's edge (route posterior x placement);
-# v8: the emission's outlier floor
 
 
 def _make_state(store_root: str, graph_dir: str, config: MatchConfig, digest: dict, force: bool):
@@ -86,7 +81,7 @@ def drive_fingerprint(store, drive_id: str, digest: dict, config: MatchConfig) -
             "can": _can_fp(store, drive_id, config),
             "graph": digest,
             "config": config.to_dict(),
-            "code": MATCH_CODE,
+            "code": stage_code("match"),
         }
     )
 

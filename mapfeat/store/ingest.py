@@ -24,6 +24,7 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
+from mapfeat._codehash import stage_code
 from mapfeat.errors import DriveLogError, InputError
 from mapfeat.store.layout import validate_drive_id
 from mapfeat.store.schemas import schema_version
@@ -49,11 +50,14 @@ class IngestConfig:
         Store folder.
     force
         Rewrite every table even when its inputs did not change.
+    tz
+        IANA zone of log times without a UTC offset (``None``: they are UTC).
     """
 
     src: str
     store: str
     force: bool = False
+    tz: str | None = None
 
 
 def _validation_params() -> dict[str, Any]:
@@ -144,17 +148,18 @@ def _fingerprint(table: str, inputs: list[dict], params: dict) -> str:
             "schema_version": schema_version(table),
             "inputs": [(r["path"], r["size"], r["sha256"]) for r in inputs],
             "params": params,
+            "code": stage_code("ingest"),
         }
     )
 
 
 def _make_state(cfg: IngestConfig) -> tuple[IngestConfig, Store, dict]:
-    return cfg, Store(cfg.store), _validation_params()
+    return cfg, Store(cfg.store), {**_validation_params(), "tz": cfg.tz}
 
 
 def _ingest_drive(state: tuple[IngestConfig, Store, dict], drive_id: str) -> dict:
     """Ingest one drive (engine task). Raises on an unusable drive."""
-    from mapfeat.io import read_can, read_frames, read_gps
+    from mapfeat.io import notes, read_can, read_frames, read_gps
 
     cfg, store, params = state
     validate_drive_id(drive_id)
@@ -174,7 +179,7 @@ def _ingest_drive(state: tuple[IngestConfig, Store, dict], drive_id: str) -> dic
     # Read and validate everything first, so a bad log writes nothing for this drive.
     data = {}
     for table in todo:
-        data[table] = readers[table](logs[table])
+        data[table] = readers[table](logs[table], tz=cfg.tz)
     rows, counts_all = {}, {}
     for table, (fp, inputs) in todo.items():
         df, counts = data[table]
@@ -191,12 +196,15 @@ def _ingest_drive(state: tuple[IngestConfig, Store, dict], drive_id: str) -> dic
         store.write(table, drive_id, df, manifest)
         rows[table] = len(df)
         counts_all[table] = counts
+    where = {t: os.path.relpath(logs[t], drive_dir) for t in todo}
     return {
         "drive_id": drive_id,
         "status": "ok",
         "written": list(todo),
         "rows": rows,
         "counts": counts_all,
+        # what the readers assumed (epoch unit, zone, synthesized times), for the CLI
+        "notes": [n for t in todo for n in notes(counts_all[t], where[t], cfg.tz)],
     }
 
 
@@ -216,6 +224,7 @@ def ingest(
     drives: list[str] | None = None,
     workers: int | None = None,
     engine: str = "local",
+    tz: str | None = None,
 ) -> list[dict]:
     """Ingest every drive of ``SRC/drives/`` into the store.
 
@@ -233,15 +242,21 @@ def ingest(
         Worker processes (default: the core count; 1 runs in-process).
     engine
         ``"local"`` or ``"ray"`` (see :func:`mapfeat.engine.run_drives`).
+    tz
+        IANA zone of log times without a UTC offset, e.g. ``"Europe/Zurich"`` (default:
+        such times are UTC, and each drive's ``notes`` say so).
 
     Returns
     -------
     list of dict
         One row per drive: ``drive_id``, ``status`` (``"ok"``, ``"skipped"`` or
         ``"error"``), ``written`` (tables written), ``rows`` (rows per written table),
-        ``counts`` (what the readers dropped/repaired) and, for errors, ``reason``.
+        ``counts`` (what the readers dropped/repaired), ``notes`` (one line per assumption
+        a reader made: epoch unit, time zone, synthesized times, absent images) and, for
+        errors, ``reason`` (an unsafe drive id comes with a suggested safe one).
     """
     from mapfeat.engine import run_drives
+    from mapfeat.io import check_tz
 
     srcp = Path(src)
     if not srcp.is_dir():
@@ -254,8 +269,13 @@ def ingest(
         try:
             good.append(validate_drive_id(d))
         except InputError as exc:
-            bad_ids.append({"drive_id": d, "status": "error", "reason": str(exc)})
-    cfg = IngestConfig(src=os.fspath(srcp), store=os.fspath(st.root), force=bool(force))
+            from mapfeat.io import safe_drive_id
+
+            reason = f"{exc}; rename the folder, e.g. to {safe_drive_id(str(d))!r}"
+            bad_ids.append({"drive_id": d, "status": "error", "reason": reason})
+    cfg = IngestConfig(
+        src=os.fspath(srcp), store=os.fspath(st.root), force=bool(force), tz=check_tz(tz)
+    )
     rows = run_drives(
         _ingest_drive,
         good,
