@@ -9,17 +9,6 @@ import pytest
 
 from mapfeat.evaluate.report import NUMBER_PATTERN
 
-# The demo drives every stage; while a stage's package is still absent the flow cannot run.
-for _mod in (
-    "mapfeat.simulate",
-    "mapfeat.graph",
-    "mapfeat.store",
-    "mapfeat.match",
-    "mapfeat.extract",
-    "mapfeat.train",
-):
-    pytest.importorskip(_mod, reason=f"{_mod} is not built yet")
-
 
 @pytest.fixture(scope="module")
 def quick_demo(tmp_path_factory):
