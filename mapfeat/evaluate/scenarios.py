@@ -1,6 +1,6 @@
 """Scenario subsets and map features for the prediction rows, selected in DuckDB.
 
-The store's views ``scenario_a``, ``scenario_b``, ``scenario_c`` (SPEC §8) define the
+The store's views ``scenario_a``, ``scenario_b``, ``scenario_c`` (docs/store.md) define the
 subsets; a prediction row is in a subset when the view holds its ``(drive_id, ts)``.
 Timestamps are compared as epoch microseconds so that a ``TIMESTAMP`` and a
 ``TIMESTAMPTZ`` column meet.

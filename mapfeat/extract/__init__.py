@@ -1,4 +1,4 @@
-"""The 15 navigation-map features of SPEC §6 on the 0.1 s grid.
+"""The 15 navigation-map features (docs/features.md) on the 0.1 s grid.
 
 :func:`features_along_route` is the pure core (route edges + along-route distances →
 features); :func:`extract_drive` turns one drive's matched fixes (and CAN speed) into the

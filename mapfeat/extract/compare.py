@@ -1,6 +1,6 @@
 """Compare extracted features with truth features (the simulator's, or any reference).
 
-The issue's accuracy targets on noisy 1 Hz GPS are :data:`TARGETS`;
+The accuracy targets on noisy 1 Hz GPS are :data:`TARGETS`;
 :func:`compare_features` computes the same figures for any pair of feature tables.
 """
 

@@ -8,10 +8,10 @@ from mapfeat.errors import ConfigError
 
 __all__ = ["ExtractConfig", "FEATURE_COLUMNS", "OUTPUT_COLUMNS", "FUTURE_HEADING_M"]
 
-#: Look-ahead distances of the ``future_heading_*`` features (SPEC §6, 6.a–e), metres.
+#: Look-ahead distances of the ``future_heading_*`` features (6.a–e in docs/features.md), metres.
 FUTURE_HEADING_M: tuple[int, ...] = (1, 5, 10, 20, 50)
 
-#: The 15 feature columns of SPEC §6, in table order.
+#: The 15 feature columns (docs/features.md), in table order.
 FEATURE_COLUMNS: tuple[str, ...] = (
     "dist_intersection_m",
     "dist_traffic_light_m",
@@ -40,10 +40,10 @@ class ExtractConfig:
         Step of the time grid in seconds; grid times are multiples of it.
     lookahead_m
         Category 1 and 4–5 features look this far ahead along the route; beyond it they
-        are NULL (``turn_number`` 0). SPEC §6 fixes 250 m.
+        are NULL (``turn_number`` 0). The feature definitions fix 250 m.
     node_pass_m
         A node (intersection, signal, crossing, sign) stays the "next" one, at distance 0,
-        until the car is this far past it. 0 (SPEC §6): only nodes at or ahead count.
+        until the car is this far past it. 0 (the definition): only nodes at or ahead count.
     intersection_min_roads
         A route node is an intersection when its ``node_road_count`` is at least this.
     road_heading_probe_m

@@ -1,4 +1,4 @@
-"""The 15 navigation-map features of SPEC §6 at along-route distances.
+"""The 15 navigation-map features (docs/features.md) at along-route distances.
 
 :func:`features_along_route` is the pure core: a route (edge indices in driving order)
 and along-route distances ``s`` in, one row of features per ``s`` out. Every definition
@@ -315,7 +315,7 @@ def features_along_route(
     edge_free_flow_kmh: np.ndarray | None = None,
     route: RouteGeometry | None = None,
 ) -> pd.DataFrame:
-    """The SPEC §6 features at along-route distances.
+    """The 15 map features at along-route distances.
 
     Parameters
     ----------
@@ -337,7 +337,7 @@ def features_along_route(
     Returns
     -------
     pandas.DataFrame
-        One row per ``s``, the 15 columns of SPEC §6 (``FEATURE_COLUMNS``) plus ``edge_id``
+        One row per ``s``, the 15 feature columns (``FEATURE_COLUMNS``) plus ``edge_id``
         (the persistent id of the edge at ``s``). Distances, headings, speeds and curvature
         are float32 (NaN is NULL); ``turn_number`` is int16; ``other_roads_heading_deg``
         is a list<float32> column (null when no intersection with a known exit is within

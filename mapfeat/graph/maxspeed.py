@@ -33,7 +33,7 @@ WALK_KMH = 5.0
 _INF = math.inf
 
 #: Implicit national limits in km/h (``inf``: no limit). Sources: OSM wiki "Default
-#: speed limits" via westnordost/osm-legal-default-speeds (see REFERENCES.md §7);
+#: speed limits" via westnordost/osm-legal-default-speeds (OSM wiki, "Key:maxspeed");
 #: values marked in docs/graph.md as representative where a country varies by region.
 NATIONAL_DEFAULTS_KMH: dict[str, dict[str, float]] = {
     "CH": {

@@ -351,7 +351,7 @@ def _segments_of(offsets: np.ndarray) -> np.ndarray:
 class RoadGraph:
     """A directed road graph held as flat numpy arrays.
 
-    Build one with :meth:`from_tables` (tables with the SPEC §4 columns),
+    Build one with :meth:`from_tables` (tables with the columns of a graph folder's ``edges.parquet`` / ``nodes.parquet``),
     :meth:`load` (a graph folder) or :func:`mapfeat.graph.build_graph` (OSM). All
     arrays are documented in ``docs/architecture.md`` (RoadGraph contract) and
     ``docs/graph.md``; treat them as read-only.

@@ -1,4 +1,4 @@
-"""Readers that turn a user's drive-log files into clean columns (SPEC §3).
+"""Readers that turn a user's drive-log files into clean columns (the ingest layout, docs/store.md).
 
 ``read_gps`` (CSV, GPX, Parquet), ``read_can`` (CSV, Parquet) and ``read_frames``
 (``frames/`` folder or ``frames.parquet``) each return ``(df, counts)``: the clean rows

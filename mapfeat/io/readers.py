@@ -140,7 +140,7 @@ def _clean_gps(raw: pd.DataFrame, where: str, extra: dict[str, int] | None = Non
             },
         )
         raise TraceFileError(f"{where}: no usable GPS fix ({cause})")
-    # A trace whose fixes all share one time has no time axis (GraphHopper issue-13). It is
+    # A trace whose fixes all share one time has no time axis (seen in GraphHopper's test tracks). It is
     # kept, flagged in the counts: the matcher then drops its speed bound (docs/match.md).
     if len(clean) > 1 and clean["ts"].nunique() == 1:
         counts["all_one_timestamp"] = len(clean)

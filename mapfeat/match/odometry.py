@@ -1,6 +1,6 @@
 """Dead reckoning from the CAN bus, and the along-route fit that uses it.
 
-A drive log has the car's wheel speed and steering-wheel angle (SPEC §3, ``can``). The
+A drive log has the car's wheel speed and steering-wheel angle (its ``can`` log). The
 speed integrates to the distance driven (an odometer) and, with a kinematic bicycle
 model, the steering to the heading turned. Neither says where the car is, but between
 two fixes both are far more precise than the GPS: the GPS bias (metres, correlated over

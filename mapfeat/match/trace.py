@@ -56,8 +56,8 @@ def match_trace(
     config
         Matcher parameters (default ``MatchConfig()``).
     can
-        The drive's CAN log (``ts``, ``speed_kmh``, optionally ``steering_deg``; SPEC
-        §3). Dead reckoning from it places the fixes along the matched route
+        The drive's CAN log (``ts``, ``speed_kmh``, optionally ``steering_deg``).
+        Dead reckoning from it places the fixes along the matched route
         (``MatchConfig.odometry``; :mod:`mapfeat.match.odometry`); the route itself is
         the HMM's either way.
 

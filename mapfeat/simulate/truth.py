@@ -1,4 +1,4 @@
-"""Truth features: the SPEC §6 features from the true positions on the true route.
+"""Truth features: the 15 map features (docs/features.md) from the true positions on the true route.
 
 The town file is built into a graph by :func:`mapfeat.graph.build_graph`; the true node
 route is mapped onto its directed edges (the graph splits ways at junctions and tagged
@@ -126,7 +126,7 @@ def _edge_through(graph, lonlat, u: int | None = None, v: int | None = None) -> 
 
 
 def truth_features(graph, route_nodes, s_nodes, route_lonlat, s_true: np.ndarray):
-    """The SPEC §6 features at the true along-route distances ``s_true``.
+    """The 15 map features at the true along-route distances ``s_true``.
 
     Returns
     -------

@@ -1,4 +1,4 @@
-"""The Parquet feature store (SPEC §5): layout, schemas, atomic writes, manifests, views.
+"""The Parquet feature store (docs/store.md): layout, schemas, atomic writes, manifests, views.
 
 Public API: :class:`Store` (per-drive partitions), :func:`open_store` (DuckDB views) and
 :func:`ingest` (drive logs of the ingest layout into the store). See ``docs/store.md``.

@@ -1,4 +1,4 @@
-"""``ingest``: copy drive logs of the ingest layout (SPEC §3) into the store, validated.
+"""``ingest``: copy drive logs of the ingest layout (docs/store.md) into the store, validated.
 
 Source layout: ``SRC/drives/<drive_id>/`` with
 
@@ -231,7 +231,7 @@ def ingest(
     Parameters
     ----------
     src
-        Source folder (SPEC §3 ingest layout).
+        Source folder (the ingest layout, docs/store.md).
     store
         Store folder or :class:`Store`.
     force

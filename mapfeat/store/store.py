@@ -341,7 +341,7 @@ class Store:
         Parameters
         ----------
         table
-            Table name (SPEC §5).
+            Table name (one of ``mapfeat.store.TABLES``).
         drive_id
             The drive.
         columns

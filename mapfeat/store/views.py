@@ -1,4 +1,4 @@
-"""DuckDB views over the store (SPEC §5): ``open_store(root)``.
+"""DuckDB views over the store (docs/store.md): ``open_store(root)``.
 
 Every table is a view over ``read_parquet`` of its partition files, read with
 ``hive_partitioning=true``, explicit hive types (``drive_id VARCHAR``, so ``00000042`` stays
@@ -10,7 +10,7 @@ schema's columns and types.
 ``ts`` (``steering_deg``, ``speed_kmh``, ``can_ts``; NULL when that sample is older than
 ``can_tolerance_s``, default 0.2 s) and with the latest camera frame at or before ``ts``
 (``frame_ts``; NULL when older than ``frame_tolerance_s``, default 1.0 s). The scenario
-views ``scenario_a|b|c`` filter ``samples`` (SPEC §8).
+views ``scenario_a|b|c`` filter ``samples``.
 """
 
 from __future__ import annotations
@@ -41,7 +41,7 @@ CAN_TOLERANCE_S = 0.2
 #: Default ASOF tolerance of the frame join in ``samples`` (seconds).
 FRAME_TOLERANCE_S = 1.0
 
-#: Scenario subsets of SPEC §8, as SQL conditions over ``samples``.
+#: The scenario subsets (docs/evaluate.md), as SQL conditions over ``samples``.
 SCENARIOS: dict[str, str] = {
     "scenario_a": "(dist_traffic_light_m < 40 OR dist_pedestrian_crossing_m < 40)"
     " AND speed_limit_kmh <= 50",

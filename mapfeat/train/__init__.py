@@ -1,4 +1,4 @@
-"""Training the paper's driving model from the feature store (SPEC §7, docs/train.md).
+"""Training the paper's driving model from the feature store (docs/train.md).
 
 torch is imported lazily: ``import mapfeat.train`` is cheap, the names below load their
 modules on first use.

@@ -52,9 +52,9 @@ __all__ = [
     "check_store",
 ]
 
-#: Categories 1–4 of SPEC §6, the LSTM inputs (8 per step): the first 8 feature columns.
+#: Feature categories 1–4 (docs/features.md), the LSTM inputs (8 per step): the first 8 feature columns.
 MAP14_COLUMNS: tuple[str, ...] = FEATURE_COLUMNS[:8]
-#: Categories 5–6 of SPEC §6, the FC inputs (7 values at the current step).
+#: Feature categories 5–6 (docs/features.md), the FC inputs (7 values at the current step).
 MAP56_COLUMNS: tuple[str, ...] = FEATURE_COLUMNS[8:]
 TARGET_COLUMNS: tuple[str, ...] = ("steering_deg", "speed_kmh")
 
