@@ -256,9 +256,18 @@ def test_file_latin1_bytes_rejected_naming_the_file(capsys, tmp_path, sim):
     assert Store(store).drive_ids("gps") == [GOOD]
 
 
-@pytest.mark.parametrize("name", ["no_trk.gpx", "no_trkseg.gpx", "no_trkpt.gpx"])
-def test_file_gpx_without_track_points(capsys, tmp_path, sim, shared_data, name):
-    data = (shared_data / "graphhopper" / name).read_bytes()
+_GPX_HEAD = '<gpx xmlns="http://www.topografix.com/GPX/1/1" creator="test" version="1.1">\n'
+# GPX files with no track point, in the three ways real exporters write them
+EMPTY_GPX = {
+    "no_trk.gpx": _GPX_HEAD + "</gpx>",
+    "no_trkseg.gpx": _GPX_HEAD + "  <trk>\n    <name>t</name>\n  </trk>\n</gpx>",
+    "no_trkpt.gpx": _GPX_HEAD + "  <trk>\n    <trkseg>\n    </trkseg>\n  </trk>\n</gpx>",
+}
+
+
+@pytest.mark.parametrize("name", sorted(EMPTY_GPX))
+def test_file_gpx_without_track_points(capsys, tmp_path, sim, name):
+    data = EMPTY_GPX[name].encode()
     src, store, rc, lines, _ = ingest_one_bad(capsys, tmp_path, sim, {name: data})
     f = src / "drives" / BAD / name
     text = data.decode("utf-8", "replace")
@@ -447,8 +456,17 @@ def _graph_fails(capsys, tmp_path, osm: Path, cause: str) -> None:
     assert [p.name for p in tmp_path.iterdir() if p.name.startswith(".")] == []
 
 
-def test_map_truncated_pbf(capsys, tmp_path, shared_data):
-    data = (shared_data / "osm" / "pyrosm_test.osm.pbf").read_bytes()
+def test_map_truncated_pbf(capsys, tmp_path):
+    import osmium
+
+    import mapfeat
+
+    tiny_town = Path(mapfeat.__file__).resolve().parent / "data" / "tiny_town.osm"
+    pbf = tmp_path / "whole.osm.pbf"
+    with osmium.SimpleWriter(str(pbf)) as writer:
+        for obj in osmium.FileProcessor(str(tiny_town)):
+            writer.add(obj)
+    data = pbf.read_bytes()
     osm = tmp_path / "cut.osm.pbf"
     osm.write_bytes(data[: len(data) // 2])
     _graph_fails(
