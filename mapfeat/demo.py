@@ -5,18 +5,20 @@ train the five ``pipelines/model*.toml`` configs at demo size → evaluate and c
 them (``report/report.md``). ``--quick`` is a small run for the test suite.
 
 Layout of ``OUT``: ``sim/`` (simulator output), ``graph/``, ``store/``,
-``runs/<config name>/`` and ``report/``. A re-run over the same ``OUT`` starts afresh.
+``runs/<config name>/`` and ``report/``. A re-run over the same ``OUT`` starts afresh;
+``OUT`` must be absent, empty, or an earlier demo folder (marked by
+``OUT/.mapfeat-output.json`` and holding nothing else), else the demo refuses to start.
 """
 
 from __future__ import annotations
 
 import argparse
-import shutil
 import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
 
+from mapfeat._outdir import claim_output_dir
 from mapfeat.errors import ConfigError, MapfeatError
 
 __all__ = [
@@ -73,6 +75,8 @@ DEMO_SIZE = DemoSize(
 )
 # a few simulated minutes, small frames, a handful of optimisation steps.
 QUICK_SIZE = DemoSize(drives=5, minutes=0.6, image_width=64, image_height=32, train_overrides=())
+# what a demo writes into OUT: only these (and its marker) are cleared by a re-run
+_DEMO_ENTRIES = ("sim", "graph", "store", "runs", "report")
 
 
 class _Stages:
@@ -129,7 +133,8 @@ def run_demo(out: str | Path = "mapfeat-demo", quick: bool = False) -> Path:
     Parameters
     ----------
     out
-        Working folder (replaced if it holds an earlier demo).
+        Working folder: absent, empty, or an earlier demo's (then cleared); any other
+        folder, the current folder and the home folder are refused.
     quick
         The small size (for tests, under two minutes).
 
@@ -153,13 +158,8 @@ def run_demo(out: str | Path = "mapfeat-demo", quick: bool = False) -> Path:
     overrides["trainer.threads"] = 1
     configs = pipeline_configs()
     out = Path(out)
-    if out.exists():
-        if not (out / "sim").exists() and any(out.iterdir()):
-            raise ConfigError(
-                f"{out}: exists and is not a mapfeat demo folder; choose another --out"
-            )
-        shutil.rmtree(out)
-    out.mkdir(parents=True)
+    # before any work: refuses the cwd, home, / and any folder not provably an earlier demo
+    claim_output_dir(out, "demo", entries=_DEMO_ENTRIES, what="mapfeat demo folder")
     sim, graph, store, runs, report = (out / n for n in ("sim", "graph", "store", "runs", "report"))
     st = _Stages(6 + len(configs))
     st.run(
