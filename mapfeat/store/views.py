@@ -16,6 +16,7 @@ views ``scenario_a|b|c`` filter ``samples``.
 from __future__ import annotations
 
 import os
+import sys
 from collections.abc import Sequence
 from pathlib import Path, PurePosixPath
 
@@ -62,16 +63,42 @@ def _lit(text: str) -> str:
     return "'" + text.replace("'", "''") + "'"
 
 
-def _first_file(root: Path | RemoteRoot, table: str) -> Path | str | None:
+def _partitions(root: Path | RemoteRoot, table: str) -> list[tuple[str, str]]:
+    """``(drive_id, path DuckDB reads)`` of every data file of ``table``, sorted."""
     if isinstance(root, RemoteRoot):
         key = table_dir(PurePosixPath(), table).as_posix()
         depth = 2 if table == "errors" else 1
-        return min(root.data_files(key, depth, DATA_FILE), default=None)
+        out = [
+            (PurePosixPath(k).parent.name.removeprefix("drive_id="), root.engine_path(k))
+            for k in root.data_files(key, depth, DATA_FILE)
+        ]
+        return sorted(out, key=lambda r: r[1])
     tdir = table_dir(root, table)
     if not tdir.is_dir():
-        return None
+        return []
     pattern = "*/*/part-0.parquet" if table == "errors" else "*/part-0.parquet"
-    return min(tdir.glob(pattern), default=None)
+    return sorted((p.parent.name.removeprefix("drive_id="), str(p)) for p in tdir.glob(pattern))
+
+
+def _tail_problem(path: str) -> str | None:
+    """Why a local file cannot be Parquet (truncated: no footer magic), else ``None``.
+
+    Eight bytes per file: enough to catch a truncated or overwritten file before DuckDB
+    fails every query that touches its table."""
+    try:
+        with open(path, "rb") as fh:
+            size = fh.seek(0, os.SEEK_END)
+            if size < 12:
+                return f"truncated ({size} bytes)"
+            fh.seek(-8, os.SEEK_END)
+            tail = fh.read(8)
+    except OSError as exc:
+        return f"cannot read: {exc.strerror or exc}"
+    if tail[4:] != b"PAR1":
+        return "truncated or not Parquet (no footer magic at the end)"
+    if int.from_bytes(tail[:4], "little") + 12 > size:
+        return "truncated (footer longer than the file)"
+    return None
 
 
 def _escape_glob(path: str) -> str:
@@ -88,12 +115,34 @@ def _glob(root: Path | RemoteRoot, table: str) -> str:
     return _lit(_escape_glob(tdir) + table_glob(root, table).removeprefix(tdir))
 
 
-def _table_sql(con, root: Path | RemoteRoot, table: str) -> str:
+def _file_list(root: Path | RemoteRoot, paths: list[str]) -> str:
+    """A ``read_parquet`` list argument of exactly these files."""
+    if isinstance(root, RemoteRoot):
+        return "[" + ", ".join(_lit(p) for p in paths) + "]"
+    return "[" + ", ".join(_lit(_escape_glob(p)) for p in paths) + "]"
+
+
+def _bad_footers(con, root, paths: list[str]) -> dict[str, str]:
+    """The files among ``paths`` whose footer DuckDB cannot read (one probe each; only
+    run when reading them all at once failed)."""
+    import duckdb
+
+    bad = {}
+    for p in paths:
+        try:
+            con.execute(f"SELECT count(*) FROM parquet_schema({_file_list(root, [p])})")
+        except duckdb.Error as exc:
+            bad[p] = str(exc).strip().splitlines()[0] if str(exc).strip() else "unreadable"
+    return bad
+
+
+def _table_sql(con, root: Path | RemoteRoot, table: str, files: list[str] | None) -> str:
+    """SQL of one table's view over ``files`` (``None``: every partition, by glob)."""
     schema = load_schema(table)
-    if _first_file(root, table) is None:
+    if files is not None and not files:
         cols = ", ".join(f"CAST(NULL AS {duckdb_type(f.type)}) AS {_q(f.name)}" for f in schema)
         return f"SELECT {cols} WHERE false"
-    glob = _glob(root, table)
+    glob = _glob(root, table) if files is None else _file_list(root, files)
     hive = (
         "{'stage': VARCHAR, 'drive_id': VARCHAR}" if table == "errors" else "{'drive_id': VARCHAR}"
     )
@@ -125,14 +174,139 @@ def _table_sql(con, root: Path | RemoteRoot, table: str) -> str:
     return f"SELECT {', '.join(cols)} FROM {src}"
 
 
+#: Tables whose partitions record the partitions they were computed from (manifest
+#: ``inputs``): a drive whose recorded input is gone or left out is left out of the
+#: derived view too, so ``samples`` never shows a drive without its inputs.
+_DERIVED = ("matched", "route", "features")
+
+
+def _recorded_inputs(con, root, files: list[str]) -> dict[str, list[str]]:
+    """Per file, the tables its manifest records as inputs (non-NULL ``inputs`` keys)."""
+    import json
+
+    if not files:
+        return {}
+    rows = con.execute(
+        f"SELECT file_name, value FROM parquet_kv_metadata({_file_list(root, files)}) "
+        "WHERE decode(key) = 'mapfeat.manifest'"
+    ).fetchall()
+    out = {}
+    for name, value in rows:
+        try:
+            inputs = json.loads(bytes(value).decode()).get("inputs")
+        except (ValueError, AttributeError, UnicodeDecodeError):
+            continue
+        if isinstance(inputs, dict):
+            out[name] = [t for t, v in inputs.items() if v is not None and t in TABLES]
+    return out
+
+
+def _quarantined(root: Path | RemoteRoot) -> dict[tuple[str, str], str]:
+    from mapfeat.store.store import Store
+
+    try:
+        return Store(root.uri if isinstance(root, RemoteRoot) else root).quarantined()
+    except Exception:  # noqa: BLE001 - an unreadable errors table must not close the store
+        return {}
+
+
+def _view_sqls(con, root: Path | RemoteRoot) -> tuple[dict[str, str], dict[str, bool], list]:
+    """SQL of every table's view, which tables have data, and what was left out:
+    ``[(table, drive_id, why, damaged)]``."""
+    import duckdb
+
+    quarantined = _quarantined(root)
+    kept: dict[str, set[str]] = {}
+    sqls: dict[str, str] = {}
+    left_out: list[tuple[str, str, str, bool]] = []
+    for table in TABLES:
+        parts = _partitions(root, table)
+        drop: dict[str, tuple[str, str, bool]] = {}  # path -> (drive, why, damaged)
+        for drive, path in parts:
+            why = quarantined.get((table, drive)) if table != "errors" else None
+            if why is not None:
+                drop[path] = (drive, f"quarantined: {why}", False)
+                continue
+            why = None if isinstance(root, RemoteRoot) else _tail_problem(path)
+            if why is not None:
+                drop[path] = (drive, why, True)
+        names = dict((p, d) for d, p in parts)
+        if table in _DERIVED:
+            files = [p for _, p in parts if p not in drop]
+            while True:
+                try:
+                    recorded = _recorded_inputs(con, root, files)
+                    break
+                except duckdb.Error:
+                    bad = _bad_footers(con, root, files)
+                    if not bad:
+                        raise
+                    drop.update({p: (names[p], f"unreadable: {w}", True) for p, w in bad.items()})
+                    files = [p for p in files if p not in bad]
+            for path in files:
+                gone = [t for t in recorded.get(path, []) if names[path] not in kept[t]]
+                if gone:
+                    why = f"its {' and '.join(gone)} partition is gone or left out"
+                    drop[path] = (names[path], why, False)
+        while True:
+            files = [p for _, p in parts if p not in drop]
+            try:
+                sqls[table] = _table_sql(con, root, table, files if drop or not files else None)
+                break
+            except duckdb.Error:
+                bad = _bad_footers(con, root, files)
+                if not bad:
+                    raise
+                drop.update({p: (names[p], f"unreadable: {why}", True) for p, why in bad.items()})
+        kept[table] = {d for d, p in parts if p not in drop}
+        left_out += [(table, d, why, dmg) for d, why, dmg in drop.values()]
+    have = {t: bool(kept[t]) for t in TABLES}
+    return sqls, have, left_out
+
+
+def _errors_sql(base: str, left_out: list, quarantined_stages: set[tuple[str, str]]) -> str:
+    """``errors`` plus one row per partition found damaged now (not yet quarantined)."""
+    rows = [
+        f"({_lit('quarantine_' + t)}, {_lit(d)}, {_lit(why)})"
+        for t, d, why, damaged in left_out
+        if damaged and t != "errors" and ("quarantine_" + t, d) not in quarantined_stages
+    ]
+    if not rows:
+        return base
+    return f"""SELECT * FROM ({base}) UNION ALL BY NAME
+        SELECT stage, drive_id, reason, now()::TIMESTAMPTZ AS ts
+        FROM (VALUES {", ".join(rows)}) v(stage, drive_id, reason)"""
+
+
+def _warn(left_out: list) -> None:
+    """One line on stderr naming what the views leave out (and why, for the first few)."""
+    if not left_out:
+        return
+    shown = "; ".join(f"{t}/drive_id={d} ({why})" for t, d, why, _ in left_out[:3])
+    more = f"; and {len(left_out) - 3} more" if len(left_out) > 3 else ""
+    print(
+        f"mapfeat: warning: {len(left_out)} partition(s) left out of the views: {shown}{more}"
+        " (see the errors table; `mapfeat verify` checks every partition)",
+        file=sys.stderr,
+    )
+
+
 def create_views(
     con,
     root: str | os.PathLike[str],
     *,
     can_tolerance_s: float = CAN_TOLERANCE_S,
     frame_tolerance_s: float = FRAME_TOLERANCE_S,
-) -> None:
+    warn: bool = True,
+) -> list[tuple[str, str, str]]:
     """(Re)create every view of the store ``root`` on the DuckDB connection ``con``.
+
+    A partition that cannot be read (truncated: no Parquet footer), that is quarantined
+    in ``errors`` (``mapfeat verify`` found it damaged), or whose inputs are gone or left
+    out (``matched``/``route`` without ``gps``; ``features`` without ``matched`` and
+    ``route``) is left out of the views; damaged ones also show in the ``errors`` view
+    (stage ``quarantine_<table>``). Tables with nothing left out read their partitions
+    by glob, so partitions written later are seen; others read the listed files.
 
     Parameters
     ----------
@@ -144,6 +318,13 @@ def create_views(
         Oldest CAN sample (seconds before ``ts``) that ``samples`` still joins.
     frame_tolerance_s
         Oldest frame (seconds before ``ts``) that ``samples`` still joins.
+    warn
+        Print one line on stderr when something is left out.
+
+    Returns
+    -------
+    list of tuple
+        ``(table, drive_id, why)`` of every partition left out.
     """
     if isinstance(root, RemoteRoot):
         pass
@@ -151,18 +332,21 @@ def create_views(
         root = RemoteRoot(str(root))
     else:
         root = Path(root).resolve()
+    sqls, have, left_out = _view_sqls(con, root)
+    quarantined = {("quarantine_" + t, d) for t, d in _quarantined(root)}
+    sqls["errors"] = _errors_sql(sqls["errors"], left_out, quarantined)
     for table in TABLES:
-        con.execute(f"CREATE OR REPLACE VIEW {table} AS {_table_sql(con, root, table)}")
+        con.execute(f"CREATE OR REPLACE VIEW {table} AS {sqls[table]}")
     can_us = max(1, int(round(float(can_tolerance_s) * 1e6)))
     frame_us = max(1, int(round(float(frame_tolerance_s) * 1e6)))
-    have = {
-        "with_can": _first_file(root, "can") is not None,
-        "with_frames": _first_file(root, "frames") is not None,
-    }
-    con.execute(f"CREATE OR REPLACE VIEW samples AS {samples_sql(None, can_us, frame_us, **have)}")
+    joins = {"with_can": have["can"], "with_frames": have["frames"]}
+    con.execute(f"CREATE OR REPLACE VIEW samples AS {samples_sql(None, can_us, frame_us, **joins)}")
     for name, cond in SCENARIOS.items():
-        sql = samples_sql(cond, can_us, frame_us, **have)
+        sql = samples_sql(cond, can_us, frame_us, **joins)
         con.execute(f"CREATE OR REPLACE VIEW {name} AS {sql}")
+    if warn:
+        _warn(left_out)
+    return [(t, d, why) for t, d, why, _ in left_out]
 
 
 def samples_sql(
