@@ -4,4 +4,5 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 .venv/bin/ruff check .
 .venv/bin/ruff format --check .
-.venv/bin/python -m pytest -q -p no:cacheprovider "$@"
+# -m selects the slow tests too (a plain `pytest` leaves them out).
+.venv/bin/python -m pytest -q -p no:cacheprovider -m "slow or not slow" "$@"
