@@ -37,21 +37,21 @@ def test_cli_builds_tiny_town(tmp_path, capsys):
     out = tmp_path / "g"
     rc, stdout, _ = run_cli(["--osm", str(TINY_TOWN), "--out", str(out)], capsys)
     assert rc == 0
-    assert "21 nodes, 43 directed edges" in stdout and "2 traffic signals, 2 crossings" in stdout
+    assert "23 nodes, 47 directed edges" in stdout and "2 traffic signals, 2 crossings" in stdout
     names = sorted(p.name for p in out.iterdir())
     assert names == [".mapfeat-output.json", "edges.parquet", "meta.json", "nodes.parquet"]
     meta = json.loads((out / "meta.json").read_text())
     assert meta["version"] == 1 and meta["source"]["kind"] == "osm"
     assert meta["projection"]["proj"].startswith("+proj=tmerc")
-    assert meta["counts"]["edges"] == 43 and "speed_limit_kmh_by_highway" in meta["defaults"]
+    assert meta["counts"]["edges"] == 47 and "speed_limit_kmh_by_highway" in meta["defaults"]
     assert "built_at" in meta
     # DuckDB without extensions
     rows = duckdb.sql(f"select count(*), sum(length_m) > 0 from '{out}/edges.parquet'").fetchall()
-    assert rows == [(43, True)]
-    assert RoadGraph.load(out).n_edges == 43
+    assert rows == [(47, True)]
+    assert RoadGraph.load(out).n_edges == 47
     # the service flag
     rc, stdout, _ = run_cli(["--osm", str(TINY_TOWN), "--out", str(out), "--service"], capsys)
-    assert rc == 0 and "46 directed edges" in stdout
+    assert rc == 0 and "50 directed edges" in stdout
 
 
 def bad_inputs(tmp_path: Path) -> dict[str, tuple[list[str], str]]:

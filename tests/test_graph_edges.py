@@ -18,6 +18,7 @@ from mapfeat.cli import main
 from mapfeat.errors import EdgesFileError
 from mapfeat.graph import RoadGraph, import_edges, read_kubicka_graph
 from mapfeat.graph.geoparquet import write_geoparquet
+from mapfeat.graph.kubicka import kubicka_to_graph
 
 FEATURES = [
     {"u": 1, "v": 2, "edge_id": 100, "oneway": True, "highway": "primary", "maxspeed_kmh": 60},
@@ -184,15 +185,24 @@ def test_kubicka_arcs_keep_ids(tmp_path, shared_data):
         out = tmp_path / f"g_{src.suffix[1:]}"
         assert main(["graph", "--edges", str(src), "--out", str(out), "--quiet"]) == 0
         g = RoadGraph.load(out)
-        assert g.n_edges == len(arcs)  # oneway arcs: nothing added
+        # oneway arcs: no reverse added; a few arcs are exact duplicates of another arc
+        # (parallel roads): each duplicate is cut in two at a new node in its middle
+        dup = len(arcs) - len({(int(a), int(b)) for a, b in arcs})
+        assert dup == 6
+        assert g.n_edges == len(arcs) + dup
+        assert g.meta["counts"]["parallel_roads_split"] == dup // 2  # twins once
         idx = g.edge_index(np.arange(len(arcs)))
         assert (idx >= 0).all()
         np.testing.assert_array_equal(g.node_id[g.edge_u[idx]], arcs[:, 0])
-        np.testing.assert_array_equal(g.node_id[g.edge_v[idx]], arcs[:, 1])
+        whole = g.node_id[g.edge_v[idx]] >= 0  # a cut arc's first piece ends at a new node
+        assert (~whole).sum() == dup
+        np.testing.assert_array_equal(g.node_id[g.edge_v[idx]][whole], arcs[whole, 1])
+        assert not np.any(g.edge_u == g.edge_v)
         np.testing.assert_allclose(g.geom_lonlat[g.geom_offsets[idx]], xy[arcs[:, 0]], atol=1e-9)
     # opposite arcs are paired as the two directions of one road
     pairs = {(int(a), int(b)) for a, b in arcs}
-    g = RoadGraph.from_tables(edges, nodes)
+    g = kubicka_to_graph(track)  # arcs as they are: one edge per arc
+    assert g.n_edges == len(arcs)
     has_opp = np.array([(int(b), int(a)) in pairs for a, b in arcs])
     assert ((g.edge_reverse >= 0) <= has_opp).all()
     assert (g.edge_reverse >= 0).sum() > 0.9 * has_opp.sum()

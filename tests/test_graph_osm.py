@@ -86,26 +86,35 @@ def test_junction_splitting(tmp_path):
 
 
 def test_way_crossing_itself(tmp_path):
-    # a lollipop: 1 -> 2 -> 3 -> 4 -> 2 -> 5; node 2 is used twice by the one way
+    # a lollipop: 1 -> 2 -> 3 -> 4 -> 2 -> 5; node 2 is used twice by the one way; the
+    # loop 2-3-4-2 is cut at its interior vertices so that no edge ends where it starts
     nodes = {1: (0, 0), 2: (1, 0), 3: (2, 1), 4: (2, -1), 5: (3, 0)}
     g = build(tmp_path, nodes, [(9, [1, 2, 3, 4, 2, 5], RES)])
-    assert sorted(g.node_id.tolist()) == [1, 2, 5]
-    assert edge_set(g) == {(1, 2), (2, 1), (2, 2), (2, 5), (5, 2)}
-    loops = [e for e in range(g.n_edges) if g.edge_u[e] == g.edge_v[e]]
-    assert len(loops) == 2  # the loop in both directions, 4 vertices each
-    assert all(g.geom_offsets[e + 1] - g.geom_offsets[e] == 4 for e in loops)
-    assert g.edge_reverse[loops[0]] == loops[1]
-    # node 2: the stem, the loop, the tail -> 3 roads
-    assert g.node_road_count[g.node_index(2)] == 3
+    assert sorted(g.node_id.tolist()) == [1, 2, 3, 4, 5]
+    loop = {(2, 3), (3, 4), (4, 2)}
+    stem = {(1, 2), (2, 5)}
+    want = loop | stem
+    assert edge_set(g) == want | {(b, a) for a, b in want}
+    assert not np.any(g.edge_u == g.edge_v)
+    for e in range(g.n_edges):
+        r = g.edge_reverse[e]
+        assert g.edge_u[r] == g.edge_v[e] and g.edge_v[r] == g.edge_u[e]
+    # ids follow the way: 1-2, 2-3, 3-4, 4-2, 2-5, forward before backward
+    order = [(1, 2), (2, 1), (2, 3), (3, 2), (3, 4), (4, 3), (4, 2), (2, 4), (2, 5), (5, 2)]
+    assert [edges_by(g)[p] for p in order] == list(range(10))
+    # node 2: the stem, both ends of the loop, the tail -> 4 roads
+    assert g.node_road_count[g.node_index(2)] == 4
+    assert g.meta["counts"]["loops_split"] == 1
 
 
-def test_closed_way_alone_is_one_loop(tmp_path):
+def test_closed_way_alone_is_cut_into_three(tmp_path):
     nodes = {1: (0, 0), 2: (1, 0), 3: (1, 1)}
     g = build(
         tmp_path, nodes, [(5, [1, 2, 3, 1], {"highway": "primary", "junction": "roundabout"})]
     )
-    assert g.n_nodes == 1 and g.n_edges == 1
-    assert g.edge_oneway[0] and g.edge_u[0] == g.edge_v[0]
+    assert g.n_nodes == 3 and g.n_edges == 3
+    assert edge_set(g) == {(1, 2), (2, 3), (3, 1)}
+    assert g.edge_oneway.all() and (g.edge_reverse == -1).all()
 
 
 @pytest.mark.parametrize(
@@ -340,8 +349,10 @@ def test_not_osm_xml(tmp_path):
 
 def test_tiny_town():
     g = build_graph(TINY_TOWN, QUIET)
-    # derived by hand from the file (see its layout): 21 graph nodes, 43 directed edges
-    assert g.n_nodes == 21 and g.n_edges == 43
+    # derived by hand from the file (see its layout): 23 graph nodes, 47 directed edges
+    # (the loop 30-31-32-30 of Schlaufenweg is cut at 31 and 32: three two-way roads)
+    assert g.n_nodes == 23 and g.n_edges == 47
+    assert {(30, 31), (31, 32), (32, 30), (31, 30), (32, 31), (30, 32)} <= edge_set(g)
     c = g.meta["counts"]
     assert (c["traffic_signals"], c["crossing"], c["give_way"], c["stop"]) == (2, 2, 1, 1)
     assert c["intersections"] == 10
@@ -365,7 +376,7 @@ def test_tiny_town():
     assert g.edge_maxspeed[e[(22, 25)]] == 80.0  # CH:rural
     assert g.edge_maxspeed[e[(1, 2)]] == 5.0  # walk
     gs = build_graph(TINY_TOWN, GraphConfig(service=True, progress=False))
-    assert gs.n_edges == 46 and "Werkhof" in set(gs.edge_name)
+    assert gs.n_edges == 50 and "Werkhof" in set(gs.edge_name)
 
 
 def test_compressed_inputs_give_the_same_graph(tmp_path):

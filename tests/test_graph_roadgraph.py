@@ -109,12 +109,18 @@ def test_parallel_roads_count_separately():
     b = line((0, 0), (25, 20), (50, 0))
     c = line((50, 0), (90, 0))
     g = RoadGraph.from_tables(pd.DataFrame({"u": [1, 1, 2], "v": [2, 2, 3], "geometry": [a, b, c]}))
-    assert g.n_edges == 6
+    # the curved one (more vertices) is cut at its middle vertex, a new node (id -1),
+    # so that no two roads join the same two nodes
+    assert g.n_edges == 8
     assert dict(zip(g.node_id.tolist(), g.node_road_count.tolist(), strict=True)) == {
+        -1: 2,
         1: 2,
         2: 3,
         3: 1,
     }
+    ll = g.node_lonlat[g.node_index(-1)]
+    np.testing.assert_allclose(ll, shapely.get_coordinates(b)[1])
+    assert g.meta["counts"]["parallel_roads_split"] == 1
 
 
 def test_wkb_geometry_and_pyarrow_input():

@@ -225,5 +225,6 @@ def import_edges(
         }
     )
     g.meta["counts"]["input_rows"] = int(rows)
-    g.meta["counts"]["reverse_edges_added"] = int(g.n_edges - rows)
+    by_splits = int(g.meta["counts"].get("edges_added_by_splits", 0))
+    g.meta["counts"]["reverse_edges_added"] = int(g.n_edges - rows - by_splits)
     return g

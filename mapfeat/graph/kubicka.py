@@ -89,9 +89,11 @@ def kubicka_to_graph(track_dir: str | os.PathLike):
     Returns
     -------
     RoadGraph
-        The graph; ``edge_id`` equals the arc id for every arc.
+        The graph; ``edge_id`` equals the arc id for every arc, and every arc is one
+        edge: the dataset's ground truth is a sequence of arc ids, so arcs are not cut
+        (a few arcs are exact duplicates of others; none starts where it ends).
     """
     from mapfeat.graph.roadgraph import RoadGraph
 
     edges, nodes = read_kubicka_graph(track_dir)
-    return RoadGraph.from_tables(edges, nodes, source=str(track_dir))
+    return RoadGraph.from_tables(edges, nodes, split_loops=False, source=str(track_dir))

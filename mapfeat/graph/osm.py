@@ -28,6 +28,7 @@ from mapfeat.graph.maxspeed import (
     parse_maxspeed,
 )
 from mapfeat.graph.roadgraph import RoadGraph, _drop_repeats, _geodesic_lengths, local_crs
+from mapfeat.graph.topology import split_loops
 
 __all__ = ["build_graph", "sniff_osm", "oneway_code", "node_flags"]
 
@@ -363,12 +364,12 @@ def build_graph(path: str | os.PathLike, config: GraphConfig | None = None) -> R
     e = seg_of.size
     nverts = b[seg_of] - a[seg_of] + 1
     local = np.arange(nverts.sum(), dtype=np.int64) - np.repeat(np.cumsum(nverts) - nverts, nverts)
-    src = np.where(
+    vsrc = np.where(
         np.repeat(is_b, nverts),
         np.repeat(b[seg_of], nverts) - local,
         np.repeat(a[seg_of], nverts) + local,
     )
-    coords = np.column_stack([lon[src], lat[src]])
+    coords = np.column_stack([lon[vsrc], lat[vsrc]])
     offsets = np.zeros(e + 1, dtype=np.int64)
     np.cumsum(nverts, out=offsets[1:])
     u_ref = np.where(is_b, ref[b[seg_of]], ref[a[seg_of]])
@@ -379,6 +380,10 @@ def build_graph(path: str | os.PathLike, config: GraphConfig | None = None) -> R
     fw = both[~is_b[both]]
     rev[fw] = fw + 1
     rev[fw + 1] = fw
+    seg_of, is_b, u_ref, v_ref, coords, offsets, rev, loops = _split_loops(
+        seg_of, is_b, u_ref, v_ref, coords, offsets, rev, ref[vsrc]
+    )
+    e = seg_of.size
     way_pos = wix[a[seg_of]]
     way_id = np.fromiter((w[0] for w in ways), dtype=np.int64, count=len(ways))[way_pos]
     highway = np.array([w[1] for w in ways], dtype=object)[way_pos]
@@ -424,6 +429,7 @@ def build_graph(path: str | os.PathLike, config: GraphConfig | None = None) -> R
             "missing_node_refs": int((~valid).sum()),
             "clipped_parts_dropped": int((~good_run & run_valid).sum()),
             "osm_segments": int(m),
+            **loops,
         },
         "defaults": _defaults_meta(config),
     }
@@ -447,6 +453,36 @@ def build_graph(path: str | os.PathLike, config: GraphConfig | None = None) -> R
         crs=crs,
         meta=meta,
     )
+
+
+def _split_loops(seg_of, is_b, u_ref, v_ref, coords, offsets, rev, vertex_ids):
+    """Cut loops and parallel roads (``mapfeat.graph.topology``), keeping the id order.
+
+    The pieces count as positions along their way: edges stay ordered by (way,
+    position along the way, forward before backward).
+    """
+    s = split_loops(u_ref, v_ref, coords, offsets, rev, vertex_ids=vertex_ids)
+    counts = {
+        "loops_split": s.loops,
+        "parallel_roads_split": s.parallel,
+        "vertices_added": s.vertices_added,
+    }
+    if s.src.size == seg_of.size:
+        return seg_of, is_b, u_ref, v_ref, coords, offsets, rev, counts
+    seg, isb = seg_of[s.src], is_b[s.src]
+    # a backward edge's pieces run against the drawn direction
+    pos = np.where(isb, s.n_pieces - 1 - s.piece, s.piece)
+    perm = np.lexsort((isb, pos, seg))
+    inv = np.empty_like(perm)
+    inv[perm] = np.arange(perm.size)
+    cnt = np.diff(s.offsets)[perm]
+    off = np.zeros(perm.size + 1, dtype=np.int64)
+    np.cumsum(cnt, out=off[1:])
+    loc = np.arange(off[-1], dtype=np.int64) - np.repeat(off[:-1], cnt)
+    xy = s.coords[np.repeat(s.offsets[:-1][perm], cnt) + loc]
+    r = s.rev[perm]
+    r = np.where(r >= 0, inv[np.maximum(r, 0)], -1)
+    return seg[perm], isb[perm], s.u[perm], s.v[perm], xy, off, r, counts
 
 
 def _defaults_meta(config: GraphConfig) -> dict:

@@ -393,6 +393,7 @@ class RoadGraph:
         *,
         config: GraphConfig | None = None,
         add_reverse: bool = True,
+        split_loops: bool = True,
         source: str = "edges table",
     ) -> RoadGraph:
         """Build a graph from an edges table and an optional nodes table.
@@ -422,6 +423,13 @@ class RoadGraph:
             new ids ``max(edge_id) + 1, + 2, ...`` in row order. Given ids are kept
             exactly. A one-row-per-road table and a table that already lists both
             directions therefore give the same graph. False: take rows as they are.
+        split_loops
+            Cut every edge from a node to itself into three and every road parallel to
+            another (same two end nodes) into two (:mod:`mapfeat.graph.topology`): the
+            first piece keeps the row's ``edge_id``, the others get new ids after every
+            other id, in row order; cut vertices become nodes with new ids below every
+            id in use; the pieces' ``length_m`` is computed. False: take the edges as
+            they are (``load``: a saved graph is already cut).
         source
             Name used in error messages.
 
@@ -559,6 +567,24 @@ class RoadGraph:
 
         # ---- nodes
         ndf = _as_pandas(nodes, "nodes table")
+        if split_loops:
+            used = None
+            if ndf is not None and "node_id" in ndf.columns and len(ndf):
+                used = _int_ids(ndf, "node_id", "nodes table")
+            cut = _split_loops(
+                u_id, v_id, coords, offsets, rev, used, edge_id,
+                {
+                    "oneway": oneway, "highway": highway, "name": name,
+                    "maxspeed": maxspeed, "speed_limit": speed_limit, "way": way,
+                    "length": length,
+                },
+            )  # fmt: skip
+            if cut is not None:
+                u_id, v_id, coords, offsets, rev, edge_id, cols, loop_counts = cut
+                oneway, highway, name = cols["oneway"], cols["highway"], cols["name"]
+                maxspeed, speed_limit, way = cols["maxspeed"], cols["speed_limit"], cols["way"]
+                length = cols["length"]
+                meta["counts"] = {**(meta.get("counts") or {}), **loop_counts}
         end_ids = np.concatenate([u_id, v_id])
         end_ll = np.concatenate([coords[offsets[:-1]], coords[offsets[1:] - 1]])
         tag_vals = {}
@@ -790,6 +816,7 @@ class RoadGraph:
             nodes,
             meta=meta,
             add_reverse=False,
+            split_loops=False,
             source=f"{root}/edges.parquet",
         )
 
@@ -1360,6 +1387,34 @@ def _geodesic_lengths(coords: np.ndarray, offsets: np.ndarray) -> np.ndarray:
     starts = np.cumsum(counts) - counts
     out[nz] = np.add.reduceat(d, starts[nz])
     return out
+
+
+def _split_loops(u_id, v_id, coords, offsets, rev, used_ids, edge_id, cols):
+    """Cut loops and parallel roads of an import; None where there is none.
+
+    Returns the new ends, geometry, twins, edge ids (piece 0 keeps the id, later pieces
+    get ``max(edge_id) + 1, ...`` in order), the per-edge columns gathered from their
+    source rows (``length`` NaN for pieces, to be computed) and the counts for meta.
+    """
+    from mapfeat.graph.topology import split_loops
+
+    s = split_loops(u_id, v_id, coords, offsets, rev, used_ids=used_ids)
+    if s.src.size == u_id.size:
+        return None
+    later = s.piece > 0
+    new_ids = edge_id[s.src].copy()
+    new_ids[later] = int(edge_id.max()) + 1 + np.arange(int(later.sum()), dtype=np.int64)
+    out = {k: (None if c is None else c[s.src]) for k, c in cols.items()}
+    is_cut = s.n_pieces > 1
+    if out["length"] is not None:
+        out["length"] = np.where(is_cut, np.nan, out["length"])
+    counts = {
+        "loops_split": s.loops,
+        "parallel_roads_split": s.parallel,
+        "vertices_added": s.vertices_added,
+        "edges_added_by_splits": int(later.sum()),
+    }
+    return s.u, s.v, s.coords, s.offsets, s.rev, new_ids, out, counts
 
 
 def _road_km(length: np.ndarray, rev: np.ndarray) -> float:
