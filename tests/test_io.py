@@ -10,8 +10,8 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
-from mapfeat.errors import DriveLogError, TraceFileError
-from mapfeat.io import parse_timestamps, read_can, read_frames, read_gps
+from mapfeat.errors import DriveLogError, InputError, TraceFileError
+from mapfeat.io import notes, parse_timestamps, read_can, read_frames, read_gps, safe_drive_id
 
 PNG = b"\x89PNG\r\n\x1a\n" + b"\x00" * 24
 JPG = b"\xff\xd8\xff\xe0" + b"\x00" * 24
@@ -277,3 +277,215 @@ def test_frames_parquet(tmp_path):
     empty.mkdir()
     with pytest.raises(DriveLogError, match="no image files"):
         read_frames(empty)
+
+
+# ------------------------------------------------------------------ epochs, zones, years
+def test_epoch_unit_detected_by_magnitude():
+    s = T0 + np.array([0.0, 0.1, 0.2])
+    for scale, unit in ((1, None), (1e3, "ms"), (1e6, "us"), (1e9, "ns")):
+        ts, counts = parse_timestamps(pd.Series(s * scale))
+        got = (ts - pd.Timestamp(T0, unit="s", tz="UTC")).dt.total_seconds().to_numpy()
+        np.testing.assert_allclose(got, [0.0, 0.1, 0.2], atol=1e-6)
+        if unit:
+            assert counts[f"epoch_{unit}"] == 3
+        assert not any(k.startswith("epoch_") for k in counts) or unit
+    # a minority in another unit is out of 1970..2100 and dropped, not rescaled
+    ts, counts = parse_timestamps(pd.Series([str(T0 * 1000), str(T0 * 1000 + 5), str(T0)]))
+    assert ts.isna().tolist() == [False, False, True]
+    assert counts["epoch_ms"] == 2 and counts["epoch_other_unit_row"] == 3
+    assert (
+        notes(counts, "f")[1] == "f: row 3: 1 epoch time(s) in another unit than the rest dropped"
+    )
+
+
+def test_gps_csv_in_milliseconds_is_read_with_a_note(tmp_path):
+    # comma2k19's utc_timestamp is in milliseconds: it used to be "unparseable timestamp"
+    path = tmp_path / "gps.csv"
+    path.write_text(f"ts,lat,lon\n{T0 * 1000},47.0,8.0\n{T0 * 1000 + 100},47.0001,8.0\n")
+    df, counts = read_gps(path)
+    assert len(df) == 2 and counts["epoch_ms"] == 2
+    assert df["ts"].iloc[1] - df["ts"].iloc[0] == pd.Timedelta(milliseconds=100)
+    assert notes(counts, "gps.csv") == [
+        "gps.csv: epoch times read as milliseconds (detected by magnitude)"
+    ]
+
+
+def test_local_times_with_tz_and_the_utc_note(tmp_path):
+    path = tmp_path / "gps.csv"
+    # winter (UTC+1) and summer (UTC+2) in Zurich, plus one time with its own offset
+    path.write_text(
+        "ts,lat,lon\n2024-01-15T12:00:00,47,8\n2024-07-15 12:00:00,47,8\n"
+        "2024-07-15T12:00:00Z,47,8\n"
+    )
+    df, counts = read_gps(path, tz="Europe/Zurich")
+    want = ["2024-01-15T11:00:00Z", "2024-07-15T10:00:00Z", "2024-07-15T12:00:00Z"]
+    assert df["ts"].tolist() == [pd.Timestamp(w) for w in want]
+    assert counts["naive_ts"] == 2
+    assert notes(counts, "f", "Europe/Zurich") == [
+        "f: 2 time(s) without a UTC offset read as Europe/Zurich local time"
+    ]
+    _, counts = read_gps(path)
+    assert "give --tz ZONE if they are local time" in notes(counts, "f")[0]
+    with pytest.raises(InputError, match="unknown time zone 'Mars/Olympus'"):
+        read_gps(path, tz="Mars/Olympus")
+
+
+def test_times_outside_1970_2100_dropped_with_row_in_the_note(tmp_path):
+    path = tmp_path / "t.gpx"
+    path.write_text(
+        '<gpx><trk><trkseg><trkpt lat="1" lon="2"><time>2020-01-01T00:00:00Z</time></trkpt>'
+        '<trkpt lat="1.1" lon="2"><time>2150-01-01T00:00:00Z</time></trkpt>'
+        '<trkpt lat="1.2" lon="2"><time>1960-01-01T00:00:00Z</time></trkpt>'
+        "</trkseg></trk></gpx>"
+    )
+    df, counts = read_gps(path)
+    assert len(df) == 1 and counts["bad_ts"] == 2 and counts["ts_out_of_years"] == 2
+    assert notes(counts, str(path)) == [
+        f"{path}: row 2: 2 time(s) before 1970 or after 2100 dropped"
+    ]
+
+
+# ----------------------------------------------------------------------------- GPX safety
+def test_gpx_utf16_doctype_and_entities_refused(tmp_path):
+    doc = (
+        '<?xml version="1.0" encoding="UTF-16"?>\n'
+        '<!DOCTYPE gpx [<!ENTITY lol "1"><!ENTITY lol2 "&lol;&lol;">]>\n'
+        '<gpx><trk><trkseg><trkpt lat="&lol;" lon="2">'
+        "<time>2020-01-01T00:00:00Z</time></trkpt></trkseg></trk></gpx>"
+    )
+    path = tmp_path / "evil16.gpx"
+    path.write_bytes(doc.encode("utf-16"))  # BOM + UTF-16: no ASCII "<!DOCTYPE" bytes
+    assert b"<!DOCTYPE" not in path.read_bytes()
+    with pytest.raises(TraceFileError, match="evil16.gpx: GPX with DOCTYPE"):
+        read_gps(path)
+    # the same document without the DTD, in UTF-16, still reads
+    plain = tmp_path / "ok16.gpx"
+    plain.write_bytes(re.sub(r"<!DOCTYPE.*\]>\n", "", doc).replace("&lol;", "1").encode("utf-16"))
+    df, _ = read_gps(plain)
+    assert df["lat"].tolist() == [1.0]
+
+
+def test_gpx_without_times_sparse_trace_stays_one_segment(tmp_path):
+    """Fixes 400 m apart without <time>: 1 s steps (400 m/s) broke the trace at every fix."""
+    import shapely
+
+    from mapfeat.graph import RoadGraph
+    from mapfeat.match import match_trace
+
+    lat0, lon0 = 47.4, 8.5
+    dlon = 400 / (6371008.8 * np.cos(np.radians(lat0))) * 180 / np.pi
+    lons = lon0 + dlon * np.arange(1, 20)
+    pts = "".join(f'<trkpt lat="{lat0}" lon="{lo:.7f}"></trkpt>' for lo in lons)
+    path = tmp_path / "sparse.gpx"
+    path.write_text(f"<gpx><trk><trkseg>{pts}</trkseg></trk></gpx>")
+    df, counts = read_gps(path)
+    assert counts["ts_synthesized"] == 19 and len(df) == 19
+    steps = df["ts"].diff().dt.total_seconds().to_numpy()[1:]
+    np.testing.assert_allclose(steps, 400 / 15.0, rtol=1e-3)  # along the path at 15 m/s
+    assert "times synthesized along the path at 15 m/s" in notes(counts, "sparse.gpx")[0]
+    road = shapely.LineString([(lon0, lat0), (lon0 + dlon * 21, lat0)])
+    graph = RoadGraph.from_tables(
+        pd.DataFrame(
+            [
+                {
+                    "edge_id": 0,
+                    "u": 0,
+                    "v": 1,
+                    "geometry": road,
+                    "oneway": False,
+                    "highway": "residential",
+                }
+            ]
+        )
+    )
+    res = match_trace(graph, df)
+    assert res.matched["edge_id"].notna().all()
+    assert res.matched["segment"].nunique() == 1
+
+
+# --------------------------------------------------------------------- frames without images
+def test_frames_with_times_but_no_image_bytes_are_kept(tmp_path):
+    path = tmp_path / "frames.parquet"
+    pq.write_table(pa.table({"ts": [float(T0 + 1), float(T0)]}), path)  # no image column
+    df, counts = read_frames(path)
+    assert len(df) == 2 and df["image"].isna().all() and counts["image_absent"] == 2
+    assert df["camera"].tolist() == ["front", "front"]
+    assert "2 frame(s) without image bytes kept as times only" in notes(counts, "f")[0]
+    mixed = tmp_path / "mixed.parquet"
+    pq.write_table(
+        pa.table({"ts": [float(T0), float(T0 + 1), float(T0 + 2)], "image": [PNG, None, b"junk"]}),
+        mixed,
+    )
+    df, counts = read_frames(mixed)
+    assert df["image"].tolist() == [PNG, None]
+    assert counts["image_absent"] == 1 and counts["bad_image"] == 1
+
+
+def test_safe_drive_id():
+    assert safe_drive_id("b0c9d2329ad1606b|2018-08-02--08-34-47--40") == (
+        "b0c9d2329ad1606b_2018-08-02--08-34-47--40"
+    )
+    assert safe_drive_id("../x") == "x" and safe_drive_id("a/b..c") == "a_b_c"
+    assert safe_drive_id("..") == "drive"
+
+
+# ------------------------------------------------------------------- ingest of such logs
+def _ingest(capsys, src, store, *extra):
+    from mapfeat.cli import main
+
+    capsys.readouterr()
+    rc = main(["ingest", "--src", str(src), "--store", str(store), "--workers", "1", *extra])
+    cap = capsys.readouterr()
+    return rc, cap.out, cap.err
+
+
+def test_ingest_keeps_a_drive_whose_frames_have_no_images(tmp_path, capsys):
+    from mapfeat.store import Store
+
+    d = tmp_path / "src" / "drives" / "d1"
+    d.mkdir(parents=True)
+    (d / "gps.csv").write_text(f"ts,lat,lon\n{T0},47,8\n{T0 + 1},47.0001,8\n")
+    (d / "can.csv").write_text(f"ts,steering_deg,speed_kmh\n{T0},1.5,30\n")
+    pq.write_table(pa.table({"ts": [float(T0), T0 + 0.05]}), d / "frames.parquet")
+    rc, out, err = _ingest(capsys, tmp_path / "src", tmp_path / "store")
+    assert rc == 0, err
+    st = Store(tmp_path / "store")
+    assert len(st.read("gps", "d1")) == 2 and len(st.read("can", "d1")) == 1
+    frames = st.read("frames", "d1")
+    assert len(frames) == 2 and frames["image"].isna().all()
+    assert "ingest: note: drive 'd1': frames.parquet: 2 frame(s) without image bytes" in out
+
+
+def test_ingest_tz_and_millisecond_notes(tmp_path, capsys):
+    from mapfeat.store import Store
+
+    d = tmp_path / "src" / "drives" / "d1"
+    d.mkdir(parents=True)
+    (d / "gps.csv").write_text(
+        "ts,lat,lon\n2024-01-15 12:00:00,47,8\n2024-01-15 12:00:01,47,8.0001\n"
+    )
+    (d / "can.csv").write_text(f"ts,steering_deg,speed_kmh\n{T0 * 1000},1.5,30\n")
+    rc, out, _ = _ingest(capsys, tmp_path / "src", tmp_path / "s1")
+    assert rc == 0
+    assert "gps.csv: 2 time(s) without a UTC offset read as UTC (give --tz ZONE" in out
+    assert "can.csv: epoch times read as milliseconds (detected by magnitude)" in out
+    assert Store(tmp_path / "s1").read("gps", "d1")["ts"].iloc[0] == pd.Timestamp(
+        "2024-01-15T12:00:00Z"
+    )
+    rc, out, _ = _ingest(capsys, tmp_path / "src", tmp_path / "s2", "--tz", "Europe/Zurich")
+    assert rc == 0 and "read as Europe/Zurich local time" in out
+    st = Store(tmp_path / "s2")
+    assert st.read("gps", "d1")["ts"].iloc[0] == pd.Timestamp("2024-01-15T11:00:00Z")
+    assert st.manifest("gps", "d1")["params"]["tz"] == "Europe/Zurich"
+    rc, _, err = _ingest(capsys, tmp_path / "src", tmp_path / "s3", "--tz", "Nowhere/Land")
+    assert rc == 2 and "unknown time zone 'Nowhere/Land'" in err
+
+
+def test_ingest_suggests_a_safe_drive_id(tmp_path, capsys):
+    src = tmp_path / "src" / "drives"
+    for name in ("ok", "b0c9d2329ad1606b|2018-08-02--08-34-47--40"):
+        (src / name).mkdir(parents=True)
+        (src / name / "gps.csv").write_text(f"ts,lat,lon\n{T0},47,8\n")
+    rc, _, err = _ingest(capsys, tmp_path / "src", tmp_path / "store")
+    assert rc == 1
+    assert "rename the folder, e.g. to 'b0c9d2329ad1606b_2018-08-02--08-34-47--40'" in err

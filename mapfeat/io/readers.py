@@ -7,9 +7,12 @@ counted; a file that cannot be read, lacks a required column or keeps no usable 
 :class:`~mapfeat.errors.TraceFileError` (GPS) or :class:`~mapfeat.errors.DriveLogError`
 (CAN, frames) naming the file, the row (1-based data row) and the cause.
 
-Timestamp rule: ISO-8601 strings (a string without a UTC offset is UTC and is counted as
-``naive_ts``), epoch seconds (1970..2100; larger values are rejected, not guessed as
-milliseconds), or Parquet timestamps (naive ones are UTC, counted).
+Timestamp rule: ISO-8601 strings (a string without a UTC offset is counted as ``naive_ts``
+and read in the ``tz`` given, else as UTC), epoch numbers (seconds, milliseconds,
+microseconds or nanoseconds, detected by magnitude and counted as ``epoch_ms`` ...), or
+Parquet timestamps (naive ones as for strings). Times before 1970 or after 2100 are dropped
+(``bad_ts``) and counted as ``ts_out_of_years`` with the first row. :func:`notes` turns the
+counts into one-line notes on what was assumed.
 
 Count keys. GPS: ``rows_in``, ``naive_ts``, ``bad_ts``, ``nonfinite_coords``,
 ``out_of_range_coords``, ``speed_nulled``, ``heading_nulled``, ``heading_wrapped``,
@@ -17,6 +20,7 @@ Count keys. GPS: ``rows_in``, ``naive_ts``, ``bad_ts``, ``nonfinite_coords``,
 ``ts_synthesized``). CAN: ``rows_in``, ``naive_ts``, ``bad_ts``, ``nonfinite``,
 ``steering_out_of_range``, ``speed_out_of_range``, ``duplicates``, ``unsorted``,
 ``rows_out``. Frames: ``rows_in``, ``naive_ts``, ``bad_ts``, ``bad_image``,
+``image_absent`` (rows with a time but no image bytes: kept, ``image`` NULL),
 ``skipped_files``, ``duplicates``, ``unsorted``, ``rows_out``.
 """
 
@@ -28,11 +32,20 @@ import re
 import xml.etree.ElementTree as ET
 from pathlib import Path
 
+import defusedxml
+import defusedxml.ElementTree as DET
 import numpy as np
 import pandas as pd
 
 from mapfeat.errors import DriveLogError, TraceFileError
-from mapfeat.io._clean import ReadResult, finish, first_bad, parse_timestamps, to_float
+from mapfeat.io._clean import (
+    GPX_ASSUMED_SPEED_MPS,
+    ReadResult,
+    finish,
+    first_bad,
+    parse_timestamps,
+    to_float,
+)
 
 __all__ = [
     "read_gps",
@@ -92,8 +105,10 @@ def _need(df: pd.DataFrame, cols: tuple[str, ...], path: Path, err: type[Excepti
 
 
 # ---------------------------------------------------------------------------------- GPS
-def _clean_gps(raw: pd.DataFrame, where: str, extra: dict[str, int] | None = None) -> ReadResult:
-    ts, counts = parse_timestamps(raw["ts"])
+def _clean_gps(
+    raw: pd.DataFrame, where: str, extra: dict[str, int] | None = None, tz: str | None = None
+) -> ReadResult:
+    ts, counts = parse_timestamps(raw["ts"], tz)
     counts.update(extra or {})
     lat = to_float(raw["lat"])
     lon = to_float(raw["lon"])
@@ -134,7 +149,7 @@ def _clean_gps(raw: pd.DataFrame, where: str, extra: dict[str, int] | None = Non
         cause = first_bad(
             reasons,
             {
-                "bad_ts": "unparseable timestamp (use ISO-8601 or epoch seconds)",
+                "bad_ts": _bad_ts_message(counts),
                 "nonfinite_coords": "lat/lon missing, NaN or infinite",
                 "out_of_range_coords": "lat/lon out of range [-90, 90] / [-180, 180]",
             },
@@ -147,11 +162,37 @@ def _clean_gps(raw: pd.DataFrame, where: str, extra: dict[str, int] | None = Non
     return ReadResult(clean, counts)
 
 
+def _bad_ts_message(counts: dict[str, int]) -> str:
+    if counts.get("ts_out_of_years") and counts.get("ts_out_of_years_row") == 1:
+        return "timestamp before 1970 or after 2100"
+    return "unparseable timestamp (use ISO-8601 or epoch seconds)"
+
+
 def _local(tag: str) -> str:
     return tag.rsplit("}", 1)[-1]
 
 
-def _read_gpx(path: Path) -> ReadResult:
+def _synth_times(lat: np.ndarray, lon: np.ndarray) -> np.ndarray:
+    """Seconds along a path without times: its haversine steps at the assumed speed, at
+    least 1 s apart (identical fixes stay distinct rows), from 1970-01-01."""
+    la, lo = np.radians(lat), np.radians(lon)
+    a = (
+        np.sin(np.diff(la) / 2) ** 2
+        + np.cos(la[:-1]) * np.cos(la[1:]) * np.sin(np.diff(lo) / 2) ** 2
+    )
+    step = 2 * 6371008.8 * np.arcsin(np.sqrt(np.clip(a, 0.0, 1.0))) / GPX_ASSUMED_SPEED_MPS
+    # a NaN step (a bad coordinate, dropped later) also counts as 1 s
+    step = np.where(np.isfinite(step), np.maximum(step, 1.0), 1.0)
+    return np.concatenate([[0.0], np.cumsum(step)])
+
+
+def _parse_gpx_bytes(data: bytes):
+    """Iterate over the parse events with defusedxml, which refuses DTDs and entities in any
+    encoding (a UTF-16 file hides them from a byte scan)."""
+    return DET.iterparse(io.BytesIO(data), events=("end",), forbid_dtd=True)
+
+
+def _read_gpx(path: Path, tz: str | None = None) -> ReadResult:
     try:
         data = path.read_bytes()
     except OSError as exc:
@@ -161,7 +202,7 @@ def _read_gpx(path: Path) -> ReadResult:
     lat, lon, times, speed, course = [], [], [], [], []
     other = 0
     try:
-        for _event, el in ET.iterparse(io.BytesIO(data), events=("end",)):
+        for _event, el in _parse_gpx_bytes(data):
             name = _local(el.tag)
             if name == "trkpt":
                 lat.append(el.get("lat"))
@@ -195,7 +236,12 @@ def _read_gpx(path: Path) -> ReadResult:
                 el.clear()
             elif name in ("rtept", "wpt"):
                 other += 1
-    except ET.ParseError as exc:
+    except defusedxml.DefusedXmlException:
+        raise TraceFileError(
+            f"{path}: GPX with DOCTYPE/entity declarations is not accepted"
+        ) from None
+    except (ET.ParseError, ValueError, LookupError) as exc:
+        # ValueError/LookupError: an encoding that the XML declaration names but Python lacks
         raise TraceFileError(f"{path}: not valid GPX/XML: {exc}") from None
     if not lat:
         kind = " (only route/way points)" if other else ""
@@ -207,13 +253,15 @@ def _read_gpx(path: Path) -> ReadResult:
         raw["heading_deg"] = pd.Series(course, dtype=object)
     extra = {"ts_synthesized": 0}
     if all(t is None for t in times):
-        # A GPX without any <time> is still a usable path: 1 s steps from the epoch.
-        raw["ts"] = np.arange(len(raw), dtype="float64")
+        # A GPX without any <time> is still a usable path. Fixed 1 s steps would make a
+        # sparse trace (fixes 100s of m apart) exceed the matcher's speed bound at every
+        # step, one segment per fix: times follow the path at a plausible speed instead.
+        raw["ts"] = _synth_times(to_float(raw["lat"]), to_float(raw["lon"]))
         extra["ts_synthesized"] = len(raw)
-    return _clean_gps(raw, str(path), extra)
+    return _clean_gps(raw, str(path), extra, tz)
 
 
-def read_gps(path: str | os.PathLike[str]) -> ReadResult:
+def read_gps(path: str | os.PathLike[str], tz: str | None = None) -> ReadResult:
     """Read a GPS trace (CSV, Parquet or GPX) into clean, sorted fixes.
 
     Parameters
@@ -221,7 +269,11 @@ def read_gps(path: str | os.PathLike[str]) -> ReadResult:
     path
         ``.csv`` / ``.parquet`` with ``ts``, ``lat``, ``lon`` and optional ``speed_kmh``,
         ``heading_deg``, ``accuracy_m``; or ``.gpx`` (track points; a GPX without any
-        ``<time>`` gets 1 s steps from 1970-01-01, counted as ``ts_synthesized``).
+        ``<time>`` gets times along its path at 15 m/s, at least 1 s apart, from
+        1970-01-01, counted as ``ts_synthesized``). DOCTYPE and entity declarations are
+        refused in any encoding.
+    tz
+        IANA zone of times without a UTC offset (default: they are UTC).
 
     Returns
     -------
@@ -236,14 +288,14 @@ def read_gps(path: str | os.PathLike[str]) -> ReadResult:
     """
     p = Path(path)
     if p.suffix.lower() == ".gpx":
-        return _read_gpx(p)
+        return _read_gpx(p, tz)
     raw = _read_table(p, TraceFileError)
     _need(raw, ("ts", "lat", "lon"), p, TraceFileError)
-    return _clean_gps(raw, str(p))
+    return _clean_gps(raw, str(p), tz=tz)
 
 
 # ---------------------------------------------------------------------------------- CAN
-def read_can(path: str | os.PathLike[str]) -> ReadResult:
+def read_can(path: str | os.PathLike[str], tz: str | None = None) -> ReadResult:
     """Read a CAN series (CSV or Parquet) of steering angle and speed.
 
     Parameters
@@ -251,6 +303,8 @@ def read_can(path: str | os.PathLike[str]) -> ReadResult:
     path
         ``.csv`` / ``.parquet`` with ``ts``, ``steering_deg`` (−720..720, left positive)
         and ``speed_kmh`` (0..180).
+    tz
+        IANA zone of times without a UTC offset (default: they are UTC).
 
     Returns
     -------
@@ -266,7 +320,7 @@ def read_can(path: str | os.PathLike[str]) -> ReadResult:
     p = Path(path)
     raw = _read_table(p, DriveLogError)
     _need(raw, ("ts", "steering_deg", "speed_kmh"), p, DriveLogError)
-    ts, counts = parse_timestamps(raw["ts"])
+    ts, counts = parse_timestamps(raw["ts"], tz)
     steer = to_float(raw["steering_deg"])
     speed = to_float(raw["speed_kmh"])
     bad_ts = ts.isna().to_numpy()
@@ -286,7 +340,7 @@ def read_can(path: str | os.PathLike[str]) -> ReadResult:
         cause = first_bad(
             reasons,
             {
-                "bad_ts": "unparseable timestamp (use ISO-8601 or epoch seconds)",
+                "bad_ts": _bad_ts_message(counts),
                 "nonfinite": "steering_deg/speed_kmh missing, NaN or infinite",
                 "steering_out_of_range": "steering_deg out of range [-720, 720]",
                 "speed_out_of_range": "speed_kmh out of range [0, 180]",
@@ -297,6 +351,11 @@ def read_can(path: str | os.PathLike[str]) -> ReadResult:
 
 
 # ------------------------------------------------------------------------------- frames
+def _absent(value: object) -> bool:
+    """No image bytes at all (a NULL/NaN cell), as opposed to bytes that are not an image."""
+    return value is None or value is pd.NA or (isinstance(value, float) and np.isnan(value))
+
+
 def _is_image(data: object) -> bool:
     return isinstance(data, bytes | bytearray | memoryview) and bytes(data[:8]).startswith(_MAGIC)
 
@@ -333,7 +392,7 @@ def _frames_from_dir(p: Path) -> tuple[pd.DataFrame, int]:
     return raw, skipped
 
 
-def read_frames(path: str | os.PathLike[str]) -> ReadResult:
+def read_frames(path: str | os.PathLike[str], tz: str | None = None) -> ReadResult:
     """Read camera frames: a ``frames/`` folder or a ``frames.parquet`` file.
 
     Parameters
@@ -341,14 +400,18 @@ def read_frames(path: str | os.PathLike[str]) -> ReadResult:
     path
         A folder of PNG/JPEG images named by timestamp (``<epoch s>.png`` or
         ``<ISO-8601>.jpg``), directly (camera ``"front"``) or in one sub-folder per camera;
-        or a Parquet file with ``ts``, ``image`` (encoded bytes) and optional ``camera``.
+        or a Parquet (or CSV) file with ``ts``, optional ``image`` (encoded bytes),
+        ``camera`` and ``path``. A row with a time but no image bytes (no ``image``
+        column, or a NULL) is kept with ``image`` NULL and counted as ``image_absent``:
+        the frame times still serve, and the drive's GPS and CAN are not lost.
+    tz
+        IANA zone of times without a UTC offset (default: they are UTC).
 
     Returns
     -------
     ReadResult
-        ``df`` with ``ts``, ``camera``, ``image`` (bytes) and ``path`` (relative to the
-        drive folder, folders only); rows with a bad timestamp or bytes that are not PNG/JPEG
-        are dropped and counted.
+        ``df`` with ``ts``, ``camera``, ``image`` (bytes or NULL) and ``path``; rows with a
+        bad timestamp or bytes that are not PNG/JPEG are dropped and counted.
 
     Raises
     ------
@@ -363,22 +426,24 @@ def read_frames(path: str | os.PathLike[str]) -> ReadResult:
             raise DriveLogError(f"{p}: no image files (*.png, *.jpg) in the frames folder")
     else:
         raw = _read_table(p, DriveLogError)
-        _need(raw, ("ts", "image"), p, DriveLogError)
-        if "camera" not in raw.columns:
-            raw["camera"] = _DEFAULT_CAMERA
-        raw["path"] = None
-    ts, counts = parse_timestamps(raw["ts"])
+        _need(raw, ("ts",), p, DriveLogError)
+        for col, default in (("image", None), ("camera", _DEFAULT_CAMERA), ("path", None)):
+            if col not in raw.columns:
+                raw[col] = default
+    ts, counts = parse_timestamps(raw["ts"], tz)
     counts["skipped_files"] = skipped
     bad_ts = ts.isna().to_numpy()
     images = raw["image"].to_numpy(dtype=object)
-    bad_img = ~np.fromiter((_is_image(b) for b in images), dtype=bool, count=len(images))
+    absent = np.fromiter((_absent(b) for b in images), dtype=bool, count=len(images))
+    bad_img = ~absent & ~np.fromiter((_is_image(b) for b in images), dtype=bool, count=len(images))
+    counts["image_absent"] = int((absent & ~bad_ts).sum())
     camera = raw["camera"].astype(object).where(raw["camera"].notna(), _DEFAULT_CAMERA)
     df = pd.DataFrame(
         {
             "ts": ts,
             "camera": camera.astype(str).to_numpy(dtype=object),
             "image": [bytes(b) if _is_image(b) else None for b in images],
-            "path": raw["path"].to_numpy(dtype=object),
+            "path": [None if _absent(x) else str(x) for x in raw["path"].to_numpy(dtype=object)],
         }
     )
     reasons = {"bad_ts": bad_ts, "bad_image": bad_img}

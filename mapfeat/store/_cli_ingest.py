@@ -21,6 +21,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--workers", type=int, default=None, help="worker processes")
     parser.add_argument("--engine", choices=("local", "ray"), default="local")
+    parser.add_argument(
+        "--tz",
+        default=None,
+        metavar="ZONE",
+        help="IANA time zone of log times without a UTC offset, e.g. Europe/Zurich "
+        "(default: such times are UTC, and a note says so)",
+    )
 
 
 def run(args: argparse.Namespace) -> int:
@@ -36,12 +43,16 @@ def run(args: argparse.Namespace) -> int:
         drives=drives,
         workers=args.workers,
         engine=args.engine,
+        tz=args.tz,
     )
     ok = [r for r in rows if r["status"] == "ok"]
     skipped = [r for r in rows if r["status"] == "skipped"]
     failed = [r for r in rows if r["status"] == "error"]
     for r in failed:
         print(f"mapfeat ingest: drive {r['drive_id']!r}: {r.get('reason')}", file=sys.stderr)
+    for r in ok:
+        for note in r.get("notes", []):
+            print(f"ingest: note: drive {r['drive_id']!r}: {note}")
     n_rows = sum(sum(r.get("rows", {}).values()) for r in ok)
     print(
         f"ingest: {len(rows)} drives: {len(ok)} written ({n_rows} rows), "
