@@ -628,7 +628,7 @@ def test_ingest_parquet_logs_and_frames(tmp_path):
         d / "can.parquet",
     )
     (d / "frames").mkdir()
-    png = b"\x89PNG\r\n\x1a\n" + b"\x00" * 16
+    png = _tiny_png()  # a whole image: ingest checks each frame's header and end
     for s in (0.0, 0.5, 1.0):
         (d / "frames" / f"{1_700_000_000 + s:.1f}.png").write_bytes(png)
     rows = ingest(src, store, workers=1)
@@ -645,6 +645,16 @@ def test_ingest_parquet_logs_and_frames(tmp_path):
     rows = ingest(src, store, workers=1)
     assert rows[0]["status"] == "error" and "several frames logs" in rows[0]["reason"]
     assert st.read("frames", "0007")["ts"].tolist() == fr["ts"].tolist()
+
+
+def _tiny_png() -> bytes:
+    import io
+
+    from PIL import Image
+
+    buf = io.BytesIO()
+    Image.new("RGB", (4, 3)).save(buf, "PNG")
+    return buf.getvalue()
 
 
 def test_killed_writer_leaves_a_readable_partition(tmp_path):

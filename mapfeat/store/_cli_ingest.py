@@ -50,6 +50,10 @@ def run(args: argparse.Namespace) -> int:
     failed = [r for r in rows if r["status"] == "error"]
     for r in failed:
         print(f"mapfeat ingest: drive {r['drive_id']!r}: {r.get('reason')}", file=sys.stderr)
+    rejected = [r for r in ok if r.get("rejected")]
+    for r in rejected:  # e.g. frames with a broken image: the other logs were written
+        for why in r["rejected"].values():
+            print(f"mapfeat ingest: rejected: {why}", file=sys.stderr)
     for r in ok:
         for note in r.get("notes", []):
             print(f"ingest: note: drive {r['drive_id']!r}: {note}")
@@ -64,4 +68,4 @@ def run(args: argparse.Namespace) -> int:
         return 2
     if failed:
         return 2 if len(failed) == len(rows) else 1
-    return 0
+    return 1 if rejected else 0

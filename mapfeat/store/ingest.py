@@ -25,7 +25,7 @@ from pathlib import Path
 from typing import Any
 
 from mapfeat._codehash import stage_code
-from mapfeat.errors import DriveLogError, InputError
+from mapfeat.errors import DriveLogError, InputError, StoreError
 from mapfeat.store.layout import validate_drive_id
 from mapfeat.store.schemas import schema_version
 from mapfeat.store.store import Store, file_info, fingerprint
@@ -170,7 +170,7 @@ def _ingest_drive(state: tuple[IngestConfig, Store, dict], drive_id: str) -> dic
     params_hash = fingerprint(params)
     todo: dict[str, tuple[str, list[dict]]] = {}
     for table, path in logs.items():
-        inputs = _inputs(_input_files(path), src, store.manifest(table, drive_id))
+        inputs = _inputs(_input_files(path), src, _previous(store, table, drive_id))
         fp = _fingerprint(table, inputs, params)
         if cfg.force or not store.is_current(table, drive_id, fp):
             todo[table] = (fp, inputs)
@@ -180,6 +180,7 @@ def _ingest_drive(state: tuple[IngestConfig, Store, dict], drive_id: str) -> dic
     data = {}
     for table in todo:
         data[table] = readers[table](logs[table], tz=cfg.tz)
+    rejected = _reject_bad_frames(data, todo, drive_id)
     rows, counts_all = {}, {}
     for table, (fp, inputs) in todo.items():
         df, counts = data[table]
@@ -205,7 +206,32 @@ def _ingest_drive(state: tuple[IngestConfig, Store, dict], drive_id: str) -> dic
         "counts": counts_all,
         # what the readers assumed (epoch unit, zone, synthesized times), for the CLI
         "notes": [n for t in todo for n in notes(counts_all[t], where[t], cfg.tz)],
+        "rejected": rejected,
     }
+
+
+def _previous(store: Store, table: str, drive_id: str) -> dict | None:
+    """The partition's manifest; ``None`` when absent or unreadable (a truncated file is
+    written again from the source, never a reason the drive fails)."""
+    try:
+        return store.manifest(table, drive_id)
+    except StoreError:
+        return None
+
+
+def _reject_bad_frames(data: dict, todo: dict, drive_id: str) -> dict[str, str]:
+    """Leave out the frames of a drive whose images are unusable (a decompression bomb,
+    a truncated or broken file): ``{"frames": reason}``; the other logs are written."""
+    from mapfeat.store.verify import check_frame_images
+
+    if "frames" not in data:
+        return {}
+    try:
+        check_frame_images(data["frames"][0], f"drive {drive_id}: frames")
+    except DriveLogError as exc:
+        del data["frames"], todo["frames"]
+        return {"frames": str(exc)}
+    return {}
 
 
 def list_drives(src: Path) -> list[str]:
@@ -287,7 +313,12 @@ def ingest(
     for row in rows:
         if row["status"] == "error":
             st.record_error(STAGE, row["drive_id"], row.get("reason", "unknown error"))
+        elif row.get("rejected"):
+            st.record_error(STAGE, row["drive_id"], "; ".join(row["rejected"].values()))
         else:
             st.clear_error(STAGE, row["drive_id"])
+    for d in good:  # every worker is gone: what killed writers left can go
+        for table in INGEST_TABLES:
+            st.sweep_temp(table, d)
     by_id = {r["drive_id"]: r for r in rows + bad_ids}
     return [by_id[d] for d in ids]
