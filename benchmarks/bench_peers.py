@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import time
 from pathlib import Path
@@ -28,7 +29,7 @@ import pandas as pd
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "benchmarks" / "peers"))
-KUB = ROOT.parent / "shared" / "data" / "kubicka2015-dev"
+KUB = Path(os.environ.get("MAPFEAT_KUBICKA", ROOT.parent / "shared" / "data" / "kubicka2015-dev"))
 OUT = ROOT / "benchmarks" / "results"
 
 from valhalla_peer import OPTIONS, PEERS, ValhallaPeer  # noqa: E402
