@@ -61,6 +61,19 @@ def run(args: argparse.Namespace) -> int:
         f"{c['traffic_signals']} traffic signals, {c['crossing']} crossings, "
         f"{c['give_way']} give-way, {c['stop']} stop"
     )
+    if c.get("degenerate_ways_skipped"):
+        n = c["degenerate_ways_skipped"]
+        print(f"  {n} way{'s' if n != 1 else ''} with fewer than two distinct nodes skipped")
+    cut = [
+        (c.get("loops_split", 0), "road{} from a node to itself cut in three"),
+        (c.get("parallel_roads_split", 0), "road{} parallel to another cut in two"),
+    ]
+    said = [m.format("s" if n != 1 else "") for n, m in cut if n]
+    if said:
+        text = ", ".join(
+            f"{n} {m}" for (n, _), m in zip([x for x in cut if x[0]], said, strict=True)
+        )
+        print(f"  {text}")
     if c.get("clipped_ways"):
         print(
             f"  {c['clipped_ways']} ways cut at the extract boundary ({c['missing_node_refs']} missing node refs)"

@@ -182,6 +182,7 @@ def _read(path: Path, fmt: str, config: GraphConfig):
     flags: dict[int, int] = {}
     ways: list[tuple] = []
     n_ways_seen = 0
+    n_degenerate = 0
     size = path.stat().st_size
     bar = tqdm(
         desc=f"reading {path.name}",
@@ -226,7 +227,8 @@ def _read(path: Path, fmt: str, config: GraphConfig):
                 else:
                     lons.append(math.nan)
                     lats.append(math.nan)
-            if len(refs) < 2:
+            if len(set(refs)) < 2:  # [n], [n, n]: no road to draw (seen in OSM data)
+                n_degenerate += 1
                 continue
             ways.append(
                 (
@@ -243,7 +245,9 @@ def _read(path: Path, fmt: str, config: GraphConfig):
             )
     except OSMFileError:
         raise
-    except (RuntimeError, OSError, ValueError) as exc:
+    except (RuntimeError, OSError, ValueError, osmium.InvalidLocationError) as exc:
+        if isinstance(exc, osmium.InvalidLocationError):
+            raise OSMFileError(_bad_coordinate(path, fmt, exc)) from None
         msg = " ".join(str(exc).split()) or type(exc).__name__
         raise OSMFileError(
             f"{path}: not a readable OSM file (truncated or corrupt?): {msg}"
@@ -251,7 +255,37 @@ def _read(path: Path, fmt: str, config: GraphConfig):
     finally:
         bar.close()
     ways.sort(key=lambda w: w[0])
-    return ways, flags, n_ways_seen
+    return ways, flags, n_ways_seen, n_degenerate
+
+
+_COORD = re.compile(rb"<node\b[^>]*?\bid=[\"'](-?\d+)[\"'][^>]*>")
+_LATLON = re.compile(rb"\b(lat|lon)=[\"']([^\"']*)[\"']")
+
+
+def _bad_coordinate(path: Path, fmt: str, exc: Exception) -> str:
+    """One-line message for a node whose lat/lon is not a number (osmium refuses the file).
+
+    The XML is scanned again for the first such node, so the message can name it.
+    """
+    opener = {"osm.gz": gzip.open, "osm.bz2": bz2.open}.get(fmt, open)
+    try:
+        with opener(path, "rb") as fh:
+            for line in fh:
+                for m in _COORD.finditer(line):
+                    for key, val in _LATLON.findall(m.group(0)):
+                        try:
+                            ok = math.isfinite(float(val))
+                        except ValueError:
+                            ok = False
+                        if not ok:
+                            return (
+                                f"{path}: node {m.group(1).decode()}: bad coordinate "
+                                f"{key.decode()}={val.decode(errors='replace')!r} (not a number "
+                                "of degrees); fix or remove that node"
+                            )
+    except (OSError, EOFError):
+        pass
+    return f"{path}: a node has a bad coordinate ({exc}); fix or remove that node"
 
 
 def _way_maxspeed(tags, direction: str) -> float:
@@ -292,10 +326,13 @@ def build_graph(path: str | os.PathLike, config: GraphConfig | None = None) -> R
     config = config or GraphConfig()
     path = Path(path)
     fmt = sniff_osm(path)
-    ways, flags, n_ways_seen = _read(path, fmt, config)
+    ways, flags, n_ways_seen, n_degenerate = _read(path, fmt, config)
     kept_desc = "motorway…living_street" + (", service" if config.service else "")
     if not ways:
-        raise EmptyGraphError(f"{path}: no drivable road ({kept_desc}) in the file")
+        why = (
+            f" ({n_degenerate} with fewer than two distinct nodes skipped)" if n_degenerate else ""
+        )
+        raise EmptyGraphError(f"{path}: no drivable road ({kept_desc}) in the file{why}")
 
     nper = np.fromiter((len(w[6]) for w in ways), dtype=np.int64, count=len(ways))
     ref = np.fromiter((r for w in ways for r in w[6]), dtype=np.int64, count=int(nper.sum()))
@@ -429,6 +466,7 @@ def build_graph(path: str | os.PathLike, config: GraphConfig | None = None) -> R
             "missing_node_refs": int((~valid).sum()),
             "clipped_parts_dropped": int((~good_run & run_valid).sum()),
             "osm_segments": int(m),
+            "degenerate_ways_skipped": int(n_degenerate),
             **loops,
         },
         "defaults": _defaults_meta(config),
