@@ -30,7 +30,11 @@ _SHOW_PRAGMAS = {
     "storage_info",
     "database_size",
 }
-_EXPLAIN = re.compile(r"^\s*explain\s+(?:analy[sz]e\s+)?", re.IGNORECASE)
+# EXPLAIN [ANALYZE], each word possibly after comments (DuckDB keeps them in the text)
+_COMMENTS = r"(?:\s|--[^\n]*(?:\n|$)|/\*.*?\*/)*"
+_EXPLAIN = re.compile(
+    rf"^{_COMMENTS}explain\b{_COMMENTS}(?:analy[sz]e\b{_COMMENTS})?", re.IGNORECASE | re.DOTALL
+)
 _PRAGMA = re.compile(r"^\s*pragma\s+([a-z_]+)", re.IGNORECASE)
 
 
@@ -62,7 +66,9 @@ def check_read_only(sql: str) -> str:
     kind = stmt.type.name
     text = stmt.query
     if kind == "EXPLAIN":
-        inner = _EXPLAIN.sub("", text, count=1)
+        inner, n = _EXPLAIN.subn("", text, count=1)
+        if n == 0 or inner == text:  # else the same text again: endless recursion
+            raise QueryError("cannot tell which statement EXPLAIN explains; write EXPLAIN first")
         check_read_only(inner)
         return text
     if kind == "PRAGMA":
@@ -112,6 +118,8 @@ def _write(tbl, fmt: str, out: Path, store: Path | None) -> None:
     out_abs = out.resolve()
     if store is not None and (out_abs == store.resolve() or store.resolve() in out_abs.parents):
         raise QueryError(f"{out}: --out must not be inside the store")
+    if out_abs.is_dir():
+        raise QueryError(f"{out}: is a folder; --out names the {fmt} file to write")
     if not out_abs.parent.is_dir():
         raise QueryError(f"{out}: folder {out_abs.parent} does not exist")
     tmp = out_abs.parent / f".{out_abs.name}.{uuid.uuid4().hex}.tmp"
@@ -121,6 +129,9 @@ def _write(tbl, fmt: str, out: Path, store: Path | None) -> None:
         else:
             pacsv.write_csv(_csv_safe(tbl), tmp)
         os.replace(tmp, out_abs)
+    except OSError as exc:  # unwritable folder, full disk (pyarrow's IO errors are OSErrors)
+        tmp.unlink(missing_ok=True)
+        raise QueryError(f"{out}: cannot write: {_one_line(exc)}") from None
     except BaseException:
         tmp.unlink(missing_ok=True)
         raise
