@@ -27,6 +27,7 @@ __all__ = [
     "NotBuiltError",
     "OutputDirError",
     "CheckpointError",
+    "SimulationError",
 ]
 
 
@@ -96,3 +97,7 @@ class OutputDirError(InputError):
 
 class CheckpointError(InputError):
     """A run folder's checkpoint or normalisation file is unreadable, unsafe or mismatched."""
+
+
+class SimulationError(MapfeatError):
+    """The simulator could not produce a usable drive (e.g. after every re-draw)."""

@@ -456,6 +456,157 @@ def test_gps_rate_option(tmp_path):
     assert not (out / "truth" / "drive_000" / "features.parquet").exists()
 
 
+# ------------------------------------------------------------------ degenerate drives
+
+
+def _drawn_drives(seed: int, minutes: float, drives: int) -> list:
+    """What the simulator drives (after its guard) for ``drives`` drives of one seed."""
+    from mapfeat.simulate import core
+    from mapfeat.simulate.routes import road_network
+    from mapfeat.simulate.town import build_town
+
+    cfg = SimConfig(seed=seed, minutes=minutes, drives=drives, frames=False, progress=False)
+    town = build_town(cfg)
+    g = road_network(town)
+    n = int(round(minutes * 600))
+    return [core._draw_drive(town, g, cfg, d, cfg.start_epoch_s, n) for d in range(drives)]
+
+
+def _longest_pinned_s(steering_deg: np.ndarray, ratio: float = 15.0) -> float:
+    """Longest run (s, 10 Hz) of steering-wheel angle within 5 % of the lock (0.6 rad)."""
+    p = np.abs(steering_deg) >= 0.95 * math.degrees(0.6) * ratio
+    if not p.any():
+        return 0.0
+    e = np.diff(np.r_[0, p.astype(np.int8), 0])
+    return float((np.flatnonzero(e == -1) - np.flatnonzero(e == 1)).max()) * 0.1
+
+
+def test_seed_0_drive_6_drives_off_instead_of_circling(tmp_path):
+    """Its route starts with a hairpin; pure pursuit once circled there at full lock."""
+    out = tmp_path / "s0"
+    simulate(
+        out,
+        SimConfig(seed=0, minutes=1, drives=7, frames=False, truth_features=False, progress=False),
+    )
+    info = json.loads((out / "truth" / "drive_006" / "driver.json").read_text())
+    can = pd.read_csv(out / "drives" / "drive_006" / "can.csv")
+    assert info["driven_m"] > 200  # it circled on 6 m before
+    assert "redraws" not in info  # the pursuit itself recovers, the guard is not needed
+    assert _longest_pinned_s(can["steering_deg"].to_numpy()) < 15.0
+    ctrl = pd.read_parquet(out / "truth" / "drive_006" / "controls.parquet")
+    assert len(ctrl) == len(can)
+    assert np.abs(ctrl["steering_deg"] - can["steering_deg"]).max() < 1.5  # CAN = truth + noise
+    assert np.abs(ctrl["speed_kmh"] - can["speed_kmh"]).max() < 1.0
+
+
+def test_no_drive_circles_or_stalls_over_many_seeds():
+    """30 seeds x 8 short drives: each gets along its route without pinned steering, and
+    almost none needs a re-draw (the pursuit works; the guard is a safety net)."""
+    from mapfeat.simulate.core import drive_is_degenerate
+
+    redraws = n = 0
+    for seed in range(30):
+        for *_, traj, r in _drawn_drives(seed, 0.3, 8):
+            n += 1
+            redraws += r > 0
+            assert drive_is_degenerate(traj, 18.0) is None
+            assert traj.s[-1] >= 9.0, f"seed {seed}: {traj.s[-1]:.1f} m"
+            assert _longest_pinned_s(np.degrees(traj.delta) * 15.0) < 15.0, f"seed {seed}"
+    assert redraws <= 0.01 * n
+
+
+def test_guard_names_what_is_wrong_and_redraws(tmp_path, monkeypatch):
+    from types import SimpleNamespace
+
+    from mapfeat.errors import SimulationError
+    from mapfeat.simulate import core
+
+    circling = SimpleNamespace(delta=np.full(600, -0.6), s=np.linspace(0.0, 6.0, 600))
+    assert "pinned at the lock for 60 s" in core.drive_is_degenerate(circling, 60.0)
+    stalled = SimpleNamespace(delta=np.zeros(600), s=np.linspace(0.0, 3.0, 600))
+    assert "got only 3.0 m" in core.drive_is_degenerate(stalled, 60.0)
+    uturn = np.r_[np.full(80, 0.6), np.zeros(520)]  # 8 s at full lock, then straight
+    fine = SimpleNamespace(delta=uturn, s=np.linspace(0.0, 400.0, 600))
+    assert core.drive_is_degenerate(fine, 60.0) is None
+
+    cfg = SimConfig(seed=5, minutes=0.3, drives=1, frames=False, progress=False)
+    plain = tmp_path / "plain"
+    simulate(plain, cfg)
+    real = core.drive_is_degenerate
+    calls = []
+
+    def reject_first(traj, duration_s, dt=0.1):
+        calls.append(1)
+        return "test rejection" if len(calls) == 1 else real(traj, duration_s, dt)
+
+    monkeypatch.setattr(core, "drive_is_degenerate", reject_first)
+    again = tmp_path / "again"
+    simulate(again, cfg)
+    info = json.loads((again / "truth" / "drive_000" / "driver.json").read_text())
+    assert info["redraws"] == 1 and len(calls) == 2
+    a = (plain / "drives" / "drive_000" / "can.csv").read_bytes()
+    assert a != (again / "drives" / "drive_000" / "can.csv").read_bytes()
+
+    monkeypatch.setattr(core, "drive_is_degenerate", lambda *a, **k: "always bad")
+    with pytest.raises(SimulationError, match=r"drive_000: no usable drive in 20 draws"):
+        simulate(tmp_path / "never", cfg)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["again", "plain"]
+
+
+# ------------------------------------------------------------------ varied parameters
+
+
+def test_vary_sensors_draws_each_drive_away_from_the_defaults(tmp_path):
+    base = SimConfig(seed=1, minutes=0.5, drives=2, frames=False, truth_features=False)
+    out = tmp_path / "v"
+    simulate(out, SimConfig(**{**base.to_dict(), "vary_sensors": 0.5, "progress": False}))
+    drawn = []
+    for d in ("drive_000", "drive_001"):
+        info = json.loads((out / "truth" / d / "driver.json").read_text())
+        sens = info["sensors"]
+        for name in ("gps_sigma_m", "gps_bias_sigma_m", "gps_bias_tau_s"):
+            assert 0.5 <= sens[name] / getattr(base, name) <= 1.5
+        assert 7.5 <= sens["steering_ratio"] <= 22.5 and 1.35 <= sens["wheelbase_m"] <= 4.05
+        drawn.append(sens)
+        # the bicycle model ran with the drawn wheelbase and the CAN with the drawn
+        # ratio: yaw rate = v tan(steering / ratio) / wheelbase, from the truth files
+        pos = pd.read_parquet(out / "truth" / d / "positions.parquet")
+        ctrl = pd.read_parquet(out / "truth" / d / "controls.parquet")
+        psi = np.unwrap(np.radians(90.0 - pos["heading_deg"].to_numpy()))
+        v = pos["speed_kmh"].to_numpy() / 3.6
+        dpsi = np.diff(psi)
+        delta = np.radians(ctrl["steering_deg"].to_numpy()[1:] / sens["steering_ratio"])
+        turning = np.abs(dpsi) > 0.004
+        assert turning.sum() > 20
+        wb = 0.5 * (v[:-1] + v[1:]) * np.tan(delta) * 0.1 / np.where(turning, dpsi, 1.0)
+        assert np.median(wb[turning]) == pytest.approx(sens["wheelbase_m"], rel=0.02)
+        # the GPS used the drawn noise: accuracy_m is its nominal sigma x [0.8, 1.25]
+        gps = pd.read_csv(out / "drives" / d / "gps.csv")
+        sigma = math.hypot(sens["gps_sigma_m"], sens["gps_bias_sigma_m"])
+        ratio = gps["accuracy_m"].to_numpy() / sigma
+        assert ratio.min() >= 0.8 - 0.06 / sigma and ratio.max() <= 1.25 + 0.06 / sigma
+    assert drawn[0] != drawn[1]
+    # off by default: no record, the defaults everywhere
+    plain = tmp_path / "p"
+    simulate(plain, SimConfig(**{**base.to_dict(), "progress": False}))
+    assert "sensors" not in json.loads((plain / "truth" / "drive_000" / "driver.json").read_text())
+
+
+def test_cli_vary_option(tmp_path, capsys):
+    out = tmp_path / "o"
+    rc = main(["simulate", "--out", str(out), "--vary", "1.5", "--no-frames", "--quiet"])
+    err = capsys.readouterr().err.strip()
+    assert rc == 2 and "vary_sensors" in err and len(err.splitlines()) == 1
+    assert not out.exists()
+    rc = main(
+        ["simulate", "--out", str(out), "--vary", "0.3", "--minutes", "0.2", "--drives", "1"]
+        + ["--no-frames", "--no-truth-features", "--quiet"]
+    )
+    assert rc == 0
+    info = json.loads((out / "truth" / "drive_000" / "driver.json").read_text())
+    assert 0.7 <= info["sensors"]["steering_ratio"] / 15.0 <= 1.3
+
+
 # ------------------------------------------------------------------ CLI errors
 
 

@@ -34,6 +34,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         action="store_true",
         help="skip truth/<drive>/features.parquet",
     )
+    parser.add_argument(
+        "--vary",
+        type=float,
+        default=0.0,
+        metavar="V",
+        help="draw each drive's GPS noise, steering ratio and wheelbase within ±V "
+        "(0.5: ±50 %%) of the defaults, recorded in its truth (default 0: off)",
+    )
     parser.add_argument("--quiet", action="store_true", help="no progress bars")
 
 
@@ -55,6 +63,7 @@ def run(args: argparse.Namespace) -> int:
         image_width=w,
         image_height=h,
         truth_features=not args.no_truth_features,
+        vary_sensors=args.vary,
         progress=not args.quiet,
     )
     out = simulate(args.out, cfg)

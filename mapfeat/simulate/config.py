@@ -3,11 +3,23 @@
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
+
+import numpy as np
 
 from mapfeat.errors import ConfigError
 
-__all__ = ["SimConfig", "START_EPOCH_S"]
+__all__ = ["SimConfig", "START_EPOCH_S", "VARIED_PARAMETERS", "vary_config"]
+
+#: What ``vary_sensors`` draws per drive: the sensor noise and the vehicle parameters that
+#: the matcher's dead reckoning assumes (its priors are the defaults below).
+VARIED_PARAMETERS: tuple[str, ...] = (
+    "gps_sigma_m",
+    "gps_bias_sigma_m",
+    "gps_bias_tau_s",
+    "steering_ratio",
+    "wheelbase_m",
+)
 
 #: 2019-06-01T08:00:00Z: the first drive starts here, so a seed gives byte-identical output.
 START_EPOCH_S = 1_559_376_000
@@ -51,6 +63,11 @@ class SimConfig:
         Wheelbase of the kinematic bicycle model.
     lane_offset_m
         Offset of the right-hand lane centre from a two-way road's centre line.
+    vary_sensors
+        0 (the default): every drive has the parameters above. ``v`` in (0, 1): each
+        drive draws each of :data:`VARIED_PARAMETERS` uniformly within ±``v`` × its
+        value here (``v`` = 0.5: ±50 %), recorded in ``truth/<drive>/driver.json`` under
+        ``sensors``, so the matcher can be measured away from its priors.
     truth_features
         Write ``truth/<drive>/features.parquet`` (needs ``mapfeat.graph`` and
         ``mapfeat.extract``).
@@ -80,6 +97,7 @@ class SimConfig:
     steering_ratio: float = 15.0
     wheelbase_m: float = 2.7
     lane_offset_m: float = 1.75
+    vary_sensors: float = 0.0
     truth_features: bool = True
     progress: bool = True
 
@@ -117,6 +135,9 @@ class SimConfig:
             v = getattr(self, name)
             if not math.isfinite(v) or v < 0:
                 raise bad(name, "must be a finite number >= 0")
+        v = self.vary_sensors
+        if not isinstance(v, int | float) or not math.isfinite(v) or not 0 <= v < 1:
+            raise bad("vary_sensors", "must be a number in [0, 1) (0.5: each drive ±50 %)")
         if self.gps_outlier_prob > 1:
             raise bad("gps_outlier_prob", "must be a probability in [0, 1]")
         if not 0 < self.gps_outage_min_s <= self.gps_outage_max_s:
@@ -127,3 +148,35 @@ class SimConfig:
     def to_dict(self) -> dict:
         """The configuration as a JSON-able dict."""
         return asdict(self)
+
+
+def vary_config(config: SimConfig, drive: int) -> tuple[SimConfig, dict[str, float]]:
+    """The configuration of drive number ``drive`` under ``config.vary_sensors``.
+
+    Parameters
+    ----------
+    config
+        The run's configuration.
+    drive
+        Drive number (0 for ``drive_000``).
+
+    Returns
+    -------
+    SimConfig
+        ``config`` itself when ``vary_sensors`` is 0, else a copy with every parameter
+        of :data:`VARIED_PARAMETERS` multiplied by a factor drawn uniformly in
+        [1 − v, 1 + v] (its own seed sequence ``[seed, 4, drive]``, so the other draws
+        of the drive are unchanged).
+    dict
+        The drawn values (empty when ``vary_sensors`` is 0).
+    """
+    v = config.vary_sensors
+    if v == 0:
+        return config, {}
+    rng = np.random.default_rng(np.random.SeedSequence([config.seed, 4, drive]))
+    factors = rng.uniform(1.0 - v, 1.0 + v, len(VARIED_PARAMETERS))
+    drawn = {
+        name: round(float(getattr(config, name) * f), 4)
+        for name, f in zip(VARIED_PARAMETERS, factors, strict=True)
+    }
+    return replace(config, **drawn), drawn

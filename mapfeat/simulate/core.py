@@ -13,10 +13,11 @@ from pathlib import Path
 import numpy as np
 
 from mapfeat._outdir import check_output_dir, replace_output_dir
-from mapfeat.errors import InputError, MapfeatError
-from mapfeat.simulate.config import SimConfig
+from mapfeat.errors import InputError, MapfeatError, SimulationError
+from mapfeat.simulate.config import SimConfig, vary_config
 from mapfeat.simulate.driver import (
     DL,
+    STEER_LIMIT_RAD,
     STOP_LINE_BEFORE_SIGNAL_M,
     build_events,
     build_path,
@@ -27,7 +28,7 @@ from mapfeat.simulate.routes import plan_route, road_network
 from mapfeat.simulate.sensors import can_samples, gps_fixes
 from mapfeat.simulate.town import Town, build_town, write_osm
 
-__all__ = ["simulate", "MANIFEST_NAME"]
+__all__ = ["simulate", "drive_is_degenerate", "MANIFEST_NAME"]
 
 MANIFEST_NAME = "simulate.json"
 _PED_RATE_S = 45.0  # mean time between pedestrians at one crossing
@@ -38,7 +39,8 @@ def simulate(out_dir: str | os.PathLike[str], config: SimConfig = SimConfig()) -
 
     Layout (see ``docs/simulate.md``): ``OUT/town.osm``; ``OUT/drives/<id>/gps.csv``,
     ``can.csv``, ``frames.parquet`` (unless ``config.frames`` is false);
-    ``OUT/truth/<id>/route.csv``, ``positions.parquet``, ``lights.parquet``,
+    ``OUT/truth/<id>/route.csv``, ``positions.parquet``, ``controls.parquet`` (the CAN
+    signals without sensor noise), ``lights.parquet``,
     ``pedestrians.parquet``, ``driver.json`` and ``features.parquet`` (when the graph and extract stages are
     installed); ``OUT/simulate.json`` (the configuration). Everything is written into a
     temporary folder beside ``OUT`` and renamed into place at the end, so a failure
@@ -119,22 +121,86 @@ def _simulate_into(root: Path, config: SimConfig) -> None:
     (root / MANIFEST_NAME).write_text(json.dumps(manifest, indent=2, sort_keys=True) + "\n")
 
 
-def _one_drive(root, town: Town, G, graph, renderer, config: SimConfig, d: int, drive_id: str):
-    rng = np.random.default_rng(np.random.SeedSequence([config.seed, 2, d]))
-    params = draw_driver(rng)
-    n_steps = int(round(config.minutes * 600))
-    route = plan_route(town, G, rng, config.minutes * 60 * 30.0 + 1000.0)
-    path = build_path(town, route, config.lane_offset_m)
-    events, cap = build_events(town, path, params, rng)
-    t_start = int(config.start_epoch_s + d * int(math.ceil(config.minutes + 5)) * 60)
+#: A drive is re-drawn when its steering stays near the lock (this fraction of the
+#: road-wheel limit) for longer than ``_MAX_PINNED_S`` in a row (a U-turn at full lock
+#: takes about 5 s; a car circling around an unreachable target stays there) ...
+_PINNED_FRACTION_OF_LOCK = 0.95
+_MAX_PINNED_S = 15.0
+#: ... or when it gets less far along its route than this mean speed (m/s) over its
+#: duration, and at most 100 m, would take it.
+_MIN_MEAN_SPEED_MS = 0.5
+_MAX_DRAWS = 20
+
+
+def drive_is_degenerate(traj, duration_s: float, dt: float = 0.1) -> str | None:
+    """Why a simulated drive is unusable (``None`` when it is fine).
+
+    Parameters
+    ----------
+    traj
+        The :class:`~mapfeat.simulate.driver.Trajectory`.
+    duration_s
+        The drive's planned duration.
+    dt
+        Time step of ``traj``.
+
+    Returns
+    -------
+    str or None
+        ``"steering pinned at the lock for N s"`` or ``"got only N m along its route"``.
+    """
+    pinned = np.abs(np.asarray(traj.delta)) >= _PINNED_FRACTION_OF_LOCK * STEER_LIMIT_RAD
+    longest = 0
+    if pinned.any():
+        edges = np.diff(np.r_[0, pinned.astype(np.int8), 0])
+        longest = int((np.flatnonzero(edges == -1) - np.flatnonzero(edges == 1)).max())
+    if longest * dt > _MAX_PINNED_S:
+        return f"steering pinned at the lock for {longest * dt:.0f} s in a row"
+    need = min(100.0, _MIN_MEAN_SPEED_MS * duration_s)
+    if float(traj.s[-1]) < need:
+        return (
+            f"got only {float(traj.s[-1]):.1f} m along its route (at least {need:.0f} m expected)"
+        )
+    return None
+
+
+def _draw_drive(town: Town, G, config: SimConfig, d: int, t_start: int, n_steps: int):
+    """Route, driver, events, pedestrians and trajectory of drive ``d``, re-drawn until usable.
+
+    The first draw uses the seed sequence the simulator always used, so a usable drive
+    is the same as before the guard existed; a re-draw ``r`` seeds ``[seed, 2, d, r]``.
+    """
     t_end = t_start + config.minutes * 60
-    peds = {}
-    for n in sorted({int(r) for k, r in zip(events.kind, events.ref, strict=True) if k == 1}):
-        m = int((t_end - t_start) / _PED_RATE_S * 2 + 10)
-        st = t_start - 30 + np.cumsum(rng.exponential(_PED_RATE_S, m))
-        peds[n] = np.column_stack([st, st + rng.uniform(6.0, 14.0, m)])
-    traj = drive(
-        path, events, cap, params, town, peds, float(t_start), n_steps, rng, config.wheelbase_m
+    why = ""
+    for r in range(_MAX_DRAWS):
+        key = [config.seed, 2, d] if r == 0 else [config.seed, 2, d, r]
+        rng = np.random.default_rng(np.random.SeedSequence(key))
+        params = draw_driver(rng)
+        route = plan_route(town, G, rng, config.minutes * 60 * 30.0 + 1000.0)
+        path = build_path(town, route, config.lane_offset_m)
+        events, cap = build_events(town, path, params, rng)
+        peds = {}
+        for n in sorted({int(e) for k, e in zip(events.kind, events.ref, strict=True) if k == 1}):
+            m = int((t_end - t_start) / _PED_RATE_S * 2 + 10)
+            st = t_start - 30 + np.cumsum(rng.exponential(_PED_RATE_S, m))
+            peds[n] = np.column_stack([st, st + rng.uniform(6.0, 14.0, m)])
+        traj = drive(
+            path, events, cap, params, town, peds, float(t_start), n_steps, rng, config.wheelbase_m
+        )
+        why = drive_is_degenerate(traj, n_steps * 0.1)
+        if why is None:
+            return params, route, path, events, peds, traj, r
+    raise SimulationError(
+        f"drive_{d:03d}: no usable drive in {_MAX_DRAWS} draws (last: {why}); try another seed"
+    )
+
+
+def _one_drive(root, town: Town, G, graph, renderer, config: SimConfig, d: int, drive_id: str):
+    t_start = int(config.start_epoch_s + d * int(math.ceil(config.minutes + 5)) * 60)
+    config, sensor_draw = vary_config(config, d)
+    n_steps = int(round(config.minutes * 600))
+    params, route, path, events, peds, traj, redraws = _draw_drive(
+        town, G, config, d, t_start, n_steps
     )
     n = len(traj.t)
     ts_us = np.int64(t_start) * 1_000_000 + np.arange(n, dtype=np.int64) * 100_000
@@ -183,6 +249,14 @@ def _one_drive(root, town: Town, G, graph, renderer, config: SimConfig, d: int, 
             "s_m": np.round(traj.s, 3),
         },
     )
+    _write_parquet(
+        tdir / "controls.parquet",
+        {
+            "ts": _ts_array(ts_us),
+            "steering_deg": np.degrees(traj.delta) * config.steering_ratio,
+            "speed_kmh": traj.v * 3.6,
+        },
+    )
     _write_parquet(tdir / "lights.parquet", town.lights.table())
     pn = sorted(peds)
     iv = np.vstack([peds[n] for n in pn]) if pn else np.zeros((0, 2))
@@ -205,6 +279,11 @@ def _one_drive(root, town: Town, G, graph, renderer, config: SimConfig, d: int, 
         "stop_line_before_signal_m": STOP_LINE_BEFORE_SIGNAL_M,
         "sample_spacing_m": DL,
     }
+    # only when they apply, so that the files of a plain drive stay as they were
+    if redraws:
+        info["redraws"] = redraws
+    if sensor_draw:
+        info["sensors"] = sensor_draw
     (tdir / "driver.json").write_text(json.dumps(info, indent=2, sort_keys=True) + "\n")
     if graph is not None:
         _write_truth_features(

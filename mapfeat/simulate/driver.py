@@ -34,17 +34,24 @@ __all__ = [
     "drive",
     "STOP_LINE_BEFORE_SIGNAL_M",
     "STOP_LINE_BEFORE_CROSSING_M",
+    "STEER_LIMIT_RAD",
     "DL",
 ]
 
 #: Sample spacing of the reference path (m).
 DL = 0.5
+#: Road-wheel angle limit (rad): the steering lock.
+STEER_LIMIT_RAD = 0.6
 #: Stop line of a signalised junction: this far (m along the route) before the node.
 STOP_LINE_BEFORE_SIGNAL_M = 6.0
 #: Where a car waits for pedestrians: this far before the crossing node.
 STOP_LINE_BEFORE_CROSSING_M = 3.0
 _SMOOTH_SIGMA_M = 5.0
 _STOP_GAP_M = 0.8  # the car stops this far before a stop line
+# pure pursuit re-localises by the nearest path point (within the next 30 m) when the car
+# is farther than this from its projected point; normal driving stays well inside it
+_LOST_M = 4.0
+_RELOCATE_PTS = 60
 
 
 @dataclass(frozen=True)
@@ -164,6 +171,7 @@ def build_path(town: Town, route: list[int], lane_offset_m: float) -> RefPath:
     tx, ty = _unit(np.gradient(xs), np.gradient(ys))
     o = gaussian_filter1d(off[k], sig, mode="nearest")
     px, py = xs + o * ty, ys - o * tx
+    px, py, s_grid = _drop_reversals(px, py, tx, ty, s_grid)
     ell = np.r_[0.0, np.cumsum(np.hypot(np.diff(px), np.diff(py)))]
     ell_u = np.r_[np.arange(0.0, ell[-1], DL)]
     ux, uy = np.interp(ell_u, ell, px), np.interp(ell_u, ell, py)
@@ -173,6 +181,30 @@ def build_path(town: Town, route: list[int], lane_offset_m: float) -> RefPath:
     kappa = gaussian_filter1d(np.gradient(psi) / DL, 2.0, mode="nearest")
     ku = np.clip(np.searchsorted(s_nodes, us, side="right") - 1, 0, len(seg) - 1)
     return RefPath(route, s_nodes, ux, uy, utx, uty, us, kappa, lim[ku])
+
+
+def _drop_reversals(px, py, tx, ty, s_grid):
+    """Drop the points where the offset lane runs against the centre line.
+
+    Offsetting a turn tighter than the lane offset (a hairpin at the route's start, where
+    the smoothing has little room) folds the lane back on itself: a cusp whose tangent
+    points backwards, where pure pursuit can chase a target inside its own turning
+    circle. A point is kept when the step from the last kept point goes forward along
+    the centre line; on a path without such folds nothing changes.
+    """
+    n = len(px)
+    keep = np.ones(n, bool)
+    dx, dy = np.diff(px), np.diff(py)
+    if n < 3 or np.all(dx * tx[1:] + dy * ty[1:] > 0):
+        return px, py, s_grid
+    last = 0
+    for j in range(1, n):
+        fwd = (px[j] - px[last]) * tx[j] + (py[j] - py[last]) * ty[j]
+        if fwd > 0 or j == n - 1:
+            last = j
+        else:
+            keep[j] = False
+    return px[keep], py[keep], s_grid[keep]
 
 
 def _unit(x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -381,6 +413,13 @@ def drive(
             e_new = i * DL + (x - X[i]) * TX[i] + (y - Y[i]) * TY[i]
             ell = max(ell, min(e_new, end_i * DL))
             i = min(int(ell / DL + 0.5), end_i)
+        if (x - X[i]) ** 2 + (y - Y[i]) ** 2 > _LOST_M**2:
+            # off the path (circling at full lock, say): projecting on the tangent of a
+            # point it has left behind never advances, so take the nearest point ahead
+            hi = min(i + _RELOCATE_PTS, end_i)
+            d2 = (path.x[i : hi + 1] - x) ** 2 + (path.y[i : hi + 1] - y) ** 2
+            i = i + int(np.argmin(d2))
+            ell = max(ell, i * DL)
         out[step] = (t - t_start, x, y, psi, v, a, delta, ell)
         n = step + 1
         if i >= end_i - 2:
@@ -472,7 +511,7 @@ def drive(
         dist_g = max(math.hypot(gx - x, gy - y), 1.0)
         d_cmd = math.atan2(2.0 * wheelbase * math.sin(ang), dist_g)
         delta += (d_cmd - delta) * min(1.0, dt / p.steer_tau_s)
-        delta = min(max(delta, -0.6), 0.6)
+        delta = min(max(delta, -STEER_LIMIT_RAD), STEER_LIMIT_RAD)
         vm = 0.5 * (v + v_new)
         dpsi = vm * math.tan(delta) / wheelbase * dt
         pm = psi + 0.5 * dpsi
