@@ -31,10 +31,9 @@ STAGE = "extract"
 
 
 def _part_fp(store, table: str, drive_id: str) -> str | None:
-    man = store.manifest(table, drive_id)
-    if man is None:
-        return None
-    return man.get("fingerprint") or f"rows={man.get('rows')},written={man.get('written_at')}"
+    # the manifest's fingerprint, or the content hash of a partition written without one
+    # (so an outside rewrite is seen); raises on a damaged partition
+    return store.input_fingerprint(table, drive_id)
 
 
 def fleet_samples(store, drive_ids: list[str], config: ExtractConfig) -> dict[str, np.ndarray]:
@@ -189,6 +188,12 @@ def _inputs(store, drive_id: str, state: dict) -> dict:
 def _task(state: dict, drive_id: str) -> dict:
     """Extract one drive (engine task)."""
     store, graph, config = state["store"], state["graph"], state["config"]
+    stale = store.stale_inputs("matched", drive_id) + store.stale_inputs("route", drive_id)
+    if stale:  # the match is older than its gps: features from it would be wrong
+        raise ExtractError(
+            f"matched/route are stale (computed from inputs since {', '.join(stale)}): "
+            "run `mapfeat match` first"
+        )
     inputs = _inputs(store, drive_id, state)
     fp = store.fingerprint(inputs)
     if not state["force"] and store.is_current("features", drive_id, fp):
@@ -271,6 +276,11 @@ def extract_store(
     graph_dir = os.fspath(graph_dir) if is_uri(os.fspath(graph_dir)) else Path(graph_dir)
     check_graph_folder(graph_dir)
     matched = set(store.drive_ids("matched")) & set(store.drive_ids("route"))
+    for d in store.drive_ids("features"):  # computed from a match that is gone: remove
+        if d not in matched and any(
+            s.endswith("(gone)") for s in store.stale_inputs("features", d)
+        ):
+            store.remove("features", d)
     if drives is None:
         if not matched:
             raise InputError(f"{store.root}: no matched drives (run `mapfeat match` first)")

@@ -40,20 +40,19 @@ def _make_state(store_root: str, graph_dir: str, config: MatchConfig, digest: di
 
 
 def _gps_fp(store, drive_id: str) -> str:
-    man = store.manifest("gps", drive_id)
-    if man is None:
+    # the manifest's fingerprint, or the content hash of a partition written without one
+    # (so an outside rewrite is seen); raises on a damaged partition
+    fp = store.input_fingerprint("gps", drive_id)
+    if fp is None:
         raise InputError(f"drive {drive_id}: no gps partition in {store.root}")
-    return man.get("fingerprint") or f"rows={man.get('rows')},written={man.get('written_at')}"
+    return fp
 
 
 def _can_fp(store, drive_id: str, config: MatchConfig) -> str | None:
     """The ``can`` partition's fingerprint when the matcher reads it, else ``None``."""
     if not config.odometry:
         return None
-    man = store.manifest("can", drive_id)
-    if man is None:
-        return None
-    return man.get("fingerprint") or f"rows={man.get('rows')},written={man.get('written_at')}"
+    return store.input_fingerprint("can", drive_id)
 
 
 def drive_fingerprint(store, drive_id: str, digest: dict, config: MatchConfig) -> str:
@@ -190,6 +189,13 @@ def match_store(
                 f"{store_root}: no gps partition for drive(s) {', '.join(missing[:5])}"
                 + (" ..." if len(missing) > 5 else "")
             )
+    # A drive whose gps partition is gone: its matched and route go too (they would
+    # otherwise stay "current" and keep the drive in the views).
+    for d in sorted(set(store.drive_ids("matched")) | set(store.drive_ids("route"))):
+        if d not in have:
+            for table in ("route", "matched"):
+                if any(s.endswith("(gone)") for s in store.stale_inputs(table, d)):
+                    store.remove(table, d)
     digest = graph_digest(graph_dir)
     # fail early (one line) on an unloadable graph rather than once per drive
     make_state = functools.partial(

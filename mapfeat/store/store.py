@@ -487,7 +487,10 @@ class Store:
         """Input tables of a derived partition that are gone, damaged or changed since it
         was written (its manifest's ``inputs`` that name a table, compared with
         :meth:`input_fingerprint`); empty when it is up to date with its inputs."""
-        man = self.manifest(table, drive_id) or {}
+        try:
+            man = self.manifest(table, drive_id) or {}
+        except StoreError:
+            return []  # the partition itself is damaged: check() says so
         inputs = man.get("inputs")
         if not isinstance(inputs, dict):
             return []
