@@ -38,8 +38,9 @@ FORBIDDEN = (
     ("a reference to the product brief", re.compile(r"\bSPEC\b")),
     ("a reference to the reference sheet", re.compile(r"\bREFERENCES(\.md\b|\s*§)")),
     ("an issue reference", re.compile(r"\bissues?\s*[#-]?\s*\d+", re.IGNORECASE)),
-    # `#12`, but not an HTML entity (&#12;), a colour (#1f77b4, "#333"), `##1` or a URL part
-    ("an issue reference", re.compile(r"(?<![\w&#/\"'])#\d{1,5}\b")),
+    # `#12`, but not an HTML entity (&#12;), a colour ("#333", #1f77b4, CSS `color: #555`),
+    # `##1` or a URL part
+    ("an issue reference", re.compile(r"(?<![\w&#/\"':])(?<!: )#\d{1,5}\b")),
 )
 
 
@@ -88,6 +89,7 @@ def test_the_scan_catches_each_kind_of_reference():
     assert [h.split(":")[1] for h in hits] == ["1", "2", "3", "4", "4", "5", "6", "7", "8", "9"]
     good = (
         'colour "#1f77b4", "#333", &#123;, ## 2. Heading, # 3 s of drive\n'
+        "h1{color:#222} .meta{color: #555}\n"
         "tissue 3, the spec of a format, the issues of real data\n"
         "[anchor](#stores-at-a-uri)\n"
     )
