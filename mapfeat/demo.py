@@ -61,7 +61,7 @@ class DemoSize:
 # ~40 simulated minutes in all. On top of the trainer's DEMO_OVERRIDES: a 10x larger
 # learning rate and 400 steps over all drivelets. With the paper's 1e-4 and 150 steps the
 # demo models stay at the constant predictor (A_s and A_v equal those of predicting the
-# training mean; see docs/evaluate.md, "Findings"), and no comparison means anything.
+# training mean; see benchmarks/results/notes.md), and no comparison means anything.
 DEMO_SIZE = DemoSize(
     drives=8,
     minutes=5.0,

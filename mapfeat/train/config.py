@@ -271,10 +271,11 @@ class TrainConfig:
         return config_from_dict(merged, source="<overrides>")
 
 
-# Sizes for `mapfeat demo` (minutes on a laptop CPU) and `--quick` (seconds, tests).
-# A demo trains ~150 steps: at the paper's lr 1e-4 that learns nothing measurable, at
-# 1e-3 the speed error of model 5 falls from 20.8 (a constant) to 8.8 km/h on the
-# benchmark store, so the demo sizes raise the learning rate.
+# Starting sizes for `mapfeat demo` (minutes on a laptop CPU) and `--quick` (seconds,
+# tests); the demo applies DEMO_SIZE.train_overrides on top (400 steps, all drivelets;
+# docs/evaluate.md, "The demo"). In so few steps the paper's lr 1e-4 learns nothing
+# measurable (model 5's speed error stays at the constant's 20.8 km/h; 8.8 at 1e-3 on
+# the benchmark store), so both sizes raise the learning rate.
 DEMO_OVERRIDES: dict[str, Any] = {
     "trainer.epochs": 1,
     "trainer.max_steps_per_epoch": 150,
