@@ -274,8 +274,8 @@ class TrainConfig:
 # Starting sizes for `mapfeat demo` (minutes on a laptop CPU) and `--quick` (seconds,
 # tests); the demo applies DEMO_SIZE.train_overrides on top (400 steps, all drivelets;
 # docs/evaluate.md, "The demo"). In so few steps the paper's lr 1e-4 learns nothing
-# measurable (model 5's speed error stays at the constant's 20.8 km/h; 8.8 at 1e-3 on
-# the benchmark store), so both sizes raise the learning rate.
+# measurable (model 5's speed error on the benchmark store: 20.5 km/h at 1e-4, 8.8 at
+# 1e-3, 20.8 for the training mean), so both sizes raise the learning rate.
 DEMO_OVERRIDES: dict[str, Any] = {
     "trainer.epochs": 1,
     "trainer.max_steps_per_epoch": 150,
