@@ -110,7 +110,6 @@ def test_no_file_refers_to_the_checkout_spec_or_issues():
 # --- links -----------------------------------------------------------------------------
 
 _FENCE = re.compile(r"^(```|~~~).*?^\1[^\n]*$", re.MULTILINE | re.DOTALL)
-_INDENTED = re.compile(r"^(?: {4}|\t).*$", re.MULTILINE)
 _CODE_SPAN = re.compile(r"(`+)(?:(?!\1).)+?\1", re.DOTALL)
 _LINK = re.compile(r"!?\[(?:[^\[\]]|\[[^\]]*\])*\]\(\s*<?([^)\s>]+)>?(?:\s+\"[^\"]*\")?\s*\)")
 _REF_DEF = re.compile(r"^\s{0,3}\[[^\]]+\]:\s*<?(\S+?)>?(?:\s+\"[^\"]*\")?\s*$", re.MULTILINE)
@@ -119,9 +118,7 @@ _HEADING = re.compile(r"^\s{0,3}#{1,6}\s+(.*?)\s*#*\s*$", re.MULTILINE)
 
 
 def _strip_code(text: str) -> str:
-    text = _FENCE.sub("", text)
-    text = _INDENTED.sub("", text)
-    return _CODE_SPAN.sub("", text)
+    return _CODE_SPAN.sub("", _FENCE.sub("", text))
 
 
 def link_targets(text: str) -> list[str]:
@@ -130,15 +127,21 @@ def link_targets(text: str) -> list[str]:
     return _LINK.findall(prose) + _REF_DEF.findall(prose) + _HTML_SRC.findall(prose)
 
 
+def _slug_char(c: str) -> bool:
+    """A letter, mark, digit or connector (``_``): what GitHub keeps of a heading."""
+    cat = unicodedata.category(c)
+    return cat[0] in "LMN" or cat == "Pc"
+
+
 def heading_anchors(text: str) -> set[str]:
     """The anchors GitHub gives the headings of a page (duplicates get -1, -2, ...)."""
     anchors: set[str] = set()
     seen: dict[str, int] = {}
     for title in _HEADING.findall(_FENCE.sub("", text)):
         title = re.sub(r"!?\[([^\]]*)\]\([^)]*\)", r"\1", title)  # a link's text only
-        slug = "".join(
-            c for c in title.strip().lower() if c in " -_" or unicodedata.category(c)[0] in "LN"
-        ).replace(" ", "-")
+        slug = "".join(c for c in title.strip().lower() if c in " -" or _slug_char(c)).replace(
+            " ", "-"
+        )
         n = seen.get(slug, 0)
         seen[slug] = n + 1
         anchors.add(slug if n == 0 else f"{slug}-{n}")
@@ -204,6 +207,17 @@ def test_readme_opens_with_the_two_commands_and_fits_on_two_screens():
     assert lines[0].startswith("# ") and lines[1] == ""
     assert lines[2:6] == ["```bash", *README_COMMANDS, "```"]
     assert len(lines) <= README_MAX_LINES, f"README.md has {len(lines)} lines"
+
+
+def test_readme_has_no_run_history():
+    text = (ROOT / "README.md").read_text("utf-8")
+    dates = re.findall(r"\b20\d\d-[01]\d-[0-3]\d\b", text)
+    hashes = [
+        h
+        for h in re.findall(r"\b[0-9a-f]{7,40}\b", text)
+        if re.search(r"\d", h) and re.search(r"[a-f]", h)
+    ]
+    assert not dates and not hashes, f"README.md carries run history: {dates + hashes}"
 
 
 def _demo_size_phrases() -> list[str]:
