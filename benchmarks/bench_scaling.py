@@ -1,4 +1,4 @@
-"""Scale match + extract over 1, 2 (and 16) workers on simulated drives (issue 9).
+"""Scale match + extract over 1, 2 (and 16) workers on simulated drives.
 
 Simulates N drives (no frames), builds the graph, ingests them, then for each worker count
 runs ``match`` and ``extract`` on a fresh copy of the store with the local engine (and,

@@ -2,9 +2,9 @@
 
     .venv/bin/python benchmarks/bench_ubodt.py [--tracks 00000000 00000018 ...] [--delta 1000]
 
-Issue 5 asks for route distances from bounded shortest-path searches *or* from a
-precomputed upper-bounded origin-destination table (Yang & Gidófalvi 2018, FMM), "measure
-both and keep the faster". Per Kubička track (each has its own graph) this prints:
+Route distances can come from bounded shortest-path searches or from a precomputed
+upper-bounded origin-destination table (Yang & Gidófalvi 2018, FMM); this measures both
+(mapfeat keeps the bounded searches). Per Kubička track (each has its own graph) this prints:
 
 - ``match_s`` / ``routing_s``: our matcher on the track (``Matcher.match``), and the part of
   it spent in the windowed, cropped, multi-source bounded Dijkstra searches;

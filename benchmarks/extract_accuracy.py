@@ -1,4 +1,4 @@
-"""Accuracy of match + extract against the simulator's truth features (issue 6 targets).
+"""Accuracy of match + extract against the simulator's truth features, with the accuracy targets.
 
     .venv/bin/python benchmarks/extract_accuracy.py [--seeds 2 5] [--drives 4] [--minutes 10]
 
