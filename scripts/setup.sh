@@ -1,6 +1,8 @@
 #!/usr/bin/env bash
 # Create .venv and install mapfeat with its dev tools. Idempotent: a second run is quick.
-# torch is pinned to the CPU build (a looser pin pulls a multi-GB CUDA build).
+# torch's version is pinned, not its build: pip takes it from its configured sources (PyPI on
+# Linux: the CUDA build; a local wheel folder may hold the CPU build). A torch already in
+# .venv at this version is kept, so install the build you want first (README, Set-up).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 PY=${PYTHON:-python3}
