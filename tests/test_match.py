@@ -1352,7 +1352,7 @@ def test_the_can_says_whether_the_car_itself_went():
 
 
 def test_excursions_are_only_round_trips_at_a_walk():
-    from mapfeat.match.trace import _excursions
+    from mapfeat.match.observe import excursions as _excursions
 
     rng = np.random.default_rng(4)
 

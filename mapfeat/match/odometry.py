@@ -301,9 +301,9 @@ def _at(t: np.ndarray, gap: np.ndarray, t_fix: np.ndarray) -> np.ndarray:
 
 def can_times(can: pd.DataFrame, origin_us: int) -> np.ndarray:
     """CAN ``ts`` as seconds since ``origin_us`` (epoch µs), NaN where unreadable."""
-    from mapfeat.match.trace import _to_datetime
+    from mapfeat.match.observe import to_datetime
 
-    us = _to_datetime(can["ts"]).dt.tz_localize(None).to_numpy(dtype="datetime64[us]")
+    us = to_datetime(can["ts"]).dt.tz_localize(None).to_numpy(dtype="datetime64[us]")
     us = us.view(np.int64)
     ok = us != np.iinfo(np.int64).min
     return np.where(ok, (us - origin_us) / 1e6, np.nan)
@@ -418,7 +418,7 @@ def fit_along_route(
     grid
         The route stretch (:func:`route_grid`).
     config
-        A ``MatchConfig``.
+        An :class:`~mapfeat.match.config.OdometryConfig`.
     iters
         Most Gauss-Newton steps (it stops when no fix moves by 5 cm).
 
@@ -469,9 +469,7 @@ def _solve(s, t, zx, zy, w, dr, idx, grid, cfg, iters: int, kappa: float | None)
     dodo = np.where(o_ok, np.diff(dr.odo[idx]), 0.0)
     # an integrated wheel speed drifts as a random walk in time: its absolute variance
     # grows with the step's duration (per second at 1 Hz, a tenth of it per 10 Hz step)
-    vo = (cfg.odometry_rel * dodo) ** 2 + cfg.odometry_abs_m**2 * (
-        1.0 if dr.per_step else np.diff(t)
-    )
+    vo = (cfg.rel * dodo) ** 2 + cfg.abs_m**2 * (1.0 if dr.per_step else np.diff(t))
     wg = w / cfg.gps_white_sigma_m**2
     if use_yaw:
         yaw = dr.yaw[idx]
@@ -487,7 +485,7 @@ def _solve(s, t, zx, zy, w, dr, idx, grid, cfg, iters: int, kappa: float | None)
         dhs = np.diff(h)
         dh = np.abs(dhs)
         lane_i = np.hypot(rx, ry)[:-1]
-        wo = np.where(o_ok, 1.0 / (vo + (cfg.odometry_turn_m * dh) ** 2), 0.0)
+        wo = np.where(o_ok, 1.0 / (vo + (cfg.turn_m * dh) ** 2), 0.0)
         eqs = _Normal(nl, nu - nl, 2 * P - 1)
         add = eqs.add
         # the fixes

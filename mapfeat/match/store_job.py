@@ -50,7 +50,7 @@ def _gps_fp(store, drive_id: str) -> str:
 
 def _can_fp(store, drive_id: str, config: MatchConfig) -> str | None:
     """The ``can`` partition's fingerprint when the matcher reads it, else ``None``."""
-    if not config.odometry:
+    if not config.odometry.enabled:
         return None
     return store.input_fingerprint("can", drive_id)
 
@@ -102,7 +102,7 @@ def _match_task(state: dict, drive_id: str) -> dict:
         can = store.read("can", drive_id) if can_fp is not None else None
         res = state["matcher"].match(gps, can)
         if len(gps) and res.matched["edge_id"].isna().all():
-            raise MatchError(f"no fix within {config.search_radius_m:g} m of a road")
+            raise MatchError(f"no fix within {config.candidates.search_radius_m:g} m of a road")
         manifest = {
             "fingerprint": fp,
             "inputs": {"gps": _gps_fp(store, drive_id), "can": can_fp},
