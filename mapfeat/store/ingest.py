@@ -160,6 +160,7 @@ def _make_state(cfg: IngestConfig) -> tuple[IngestConfig, Store, dict]:
 def _ingest_drive(state: tuple[IngestConfig, Store, dict], drive_id: str) -> dict:
     """Ingest one drive (engine task). Raises on an unusable drive."""
     from mapfeat.io import notes, read_can, read_frames, read_gps
+    from mapfeat.io.reference import plan_references, write_references
 
     cfg, store, params = state
     validate_drive_id(drive_id)
@@ -174,7 +175,9 @@ def _ingest_drive(state: tuple[IngestConfig, Store, dict], drive_id: str) -> dic
         fp = _fingerprint(table, inputs, params)
         if cfg.force or not store.is_current(table, drive_id, fp):
             todo[table] = (fp, inputs)
-    if not todo:
+    # reference features (drive folder's reference/<name>.parquet -> features/<name>/)
+    refs = plan_references(store, drive_dir, drive_id, cfg.force)
+    if not todo and not refs:
         return {"drive_id": drive_id, "status": "skipped", "written": [], "rows": {}}
     # Read and validate everything first, so a bad log writes nothing for this drive.
     data = {}
@@ -197,11 +200,13 @@ def _ingest_drive(state: tuple[IngestConfig, Store, dict], drive_id: str) -> dic
         store.write(table, drive_id, df, manifest)
         rows[table] = len(df)
         counts_all[table] = counts
+    ref_rows = write_references(store, refs)
+    rows.update(ref_rows)
     where = {t: os.path.relpath(logs[t], drive_dir) for t in todo}
     return {
         "drive_id": drive_id,
         "status": "ok",
-        "written": list(todo),
+        "written": [*todo, *ref_rows],
         "rows": rows,
         "counts": counts_all,
         # what the readers assumed (epoch unit, zone, synthesized times), for the CLI
