@@ -3,7 +3,7 @@
 Each track folder ``N/`` holds tab-separated ``N.nodes`` (lon, lat; node id = line),
 ``N.arcs`` (from, to; arc id = line), ``N.track`` (lon, lat, t seconds) and ``N.route``
 (the true arc ids, in order). The score is Newson & Krumm's route mismatch fraction on
-arc ids, as the shared data README defines it: arcs with identical endpoint coordinates
+arc ids, scored as follows: arcs with identical endpoint coordinates
 count as one arc, an arc repeated back to back in the matched path is one traversal, and
 both routes are multisets (loops count).
 
