@@ -1471,3 +1471,50 @@ def test_normal_equations_solve_the_weighted_least_squares_problem():
     A, b, w = np.vstack(A), np.concatenate(b), np.sqrt(np.concatenate(w))
     want = np.linalg.lstsq(A * w[:, None], b * w, rcond=None)[0]
     np.testing.assert_allclose(eqs.solve(), want, rtol=1e-9, atol=1e-9)
+
+
+# --------------------------------------------------------------------------- break reasons
+def _reasons(res):
+    """break_reason per segment, from the matched table."""
+    m = res.matched
+    return [
+        None if pd.isna(v) else v for v in m.groupby("segment")["break_reason"].first().tolist()
+    ]
+
+
+def test_break_reason_gap_and_speed():
+    g = make_graph([(0, 0, 1, [(0, 0), (3000, 0)], True)])
+    x = np.r_[np.arange(0, 100, 10.0), np.arange(1000, 1100, 10.0)]
+    # 900 m in 1 s: a route exists, but not at 55 m/s
+    t = np.r_[np.arange(10.0), 10.0 + np.arange(10.0)]
+    res = match_trace(g, make_trace(x, np.zeros(len(x)), t=t))
+    assert _reasons(res) == [None, "speed"]
+    assert res.matched["break_reason"].dtype == "string"
+    # the same jump 10 minutes later: a time gap
+    t = np.r_[np.arange(10.0), 600.0 + np.arange(10.0)]
+    res = match_trace(g, make_trace(x, np.zeros(len(x)), t=t))
+    assert _reasons(res) == [None, "gap"]
+    # a gap where the car stood still: a new segment, reason gap
+    x2 = np.r_[np.arange(0, 100, 10.0), np.arange(90, 190, 10.0)]
+    res = match_trace(g, make_trace(x2, np.zeros(len(x2)), t=t))
+    assert _reasons(res) == [None, "gap"]
+
+
+def test_break_reason_unroutable_and_no_candidate():
+    # two roads 400 m apart that do not meet
+    g = make_graph([(0, 0, 1, [(0, 0), (500, 0)], True), (1, 2, 3, [(0, 400), (500, 400)], True)])
+    xa = np.arange(0, 200, 10.0)
+    xb = np.arange(200, 400, 10.0)
+    tr = make_trace(np.r_[xa, xb], np.r_[np.zeros(len(xa)), np.full(len(xb), 400.0)], dt=2.0)
+    res = match_trace(g, tr)
+    assert _reasons(res) == [None, "unroutable"]
+    # the car leaves the graph between the two: fixes 200 m from any road
+    mid = np.full(5, 200.0)
+    tr = make_trace(
+        np.r_[xa, np.full(5, 1500.0), xb],
+        np.r_[np.zeros(len(xa)), mid, np.full(len(xb), 400.0)],
+        dt=2.0,
+    )
+    res = match_trace(g, tr)
+    assert _reasons(res) == [None, "no_candidate"]
+    assert res.matched["break_reason"].iloc[: len(xa)].isna().all()
