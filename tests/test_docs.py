@@ -4,7 +4,8 @@ Users get the repository, nothing beside it: no development notes, no issue trac
 product brief. So no file under ``docs/`` or ``mapfeat/``, nor ``README.md`` or
 ``CHANGELOG.md``, may point at the development checkout's neighbour folder (``../shared``),
 at its brief or reference sheet (``SPEC``, ``SPEC §N``, ``REFERENCES.md``, ``REFERENCES §N``),
-or at an issue (``issue 12``, ``issues 3``, ``issue-13``, ``#12``). Nothing is allow-listed:
+or at an issue (``issue 12``, ``issues 3``, ``issue-13``, ``#12``), nor at the development
+checkout's real data (``shared/data``, "the shared data"). Nothing is allow-listed:
 a hit is a failure that names the file, the line and the text.
 
 Every relative link and image in ``README.md`` and ``docs/**/*.md`` must name an existing
@@ -35,6 +36,7 @@ README_MAX_LINES = 100
 
 FORBIDDEN = (
     ("a path into the development checkout's neighbour folder", re.compile(r"\.\./shared")),
+    ("the development checkout's real data", re.compile(r"\bshared/data\b|\bshared data\b")),
     ("a reference to the product brief", re.compile(r"\bSPEC\b")),
     ("a reference to the reference sheet", re.compile(r"\bREFERENCES(\.md\b|\s*§)")),
     ("an issue reference", re.compile(r"\bissues?\s*[#-]?\s*\d+", re.IGNORECASE)),
@@ -84,9 +86,23 @@ def test_the_scan_catches_each_kind_of_reference():
         "GraphHopper issue-13\n"
         "(#12)\n"
         "see #7.\n"
+        "as the shared data README says\n"
     )
     hits = _forbidden_hits(bad, "x.md")
-    assert [h.split(":")[1] for h in hits] == ["1", "2", "3", "4", "4", "5", "6", "7", "8", "9"]
+    assert [h.split(":")[1] for h in hits] == [
+        "1",
+        "1",
+        "2",
+        "3",
+        "4",
+        "4",
+        "5",
+        "6",
+        "7",
+        "8",
+        "9",
+        "10",
+    ]
     good = (
         'colour "#1f77b4", "#333", &#123;, ## 2. Heading, # 3 s of drive\n'
         "h1{color:#222} .meta{color: #555}\n"
