@@ -271,3 +271,33 @@ def test_graph_replaces_its_own_output(tmp_path, capsys):
     assert main(["graph", "--osm", str(TINY_TOWN), "--out", str(out)]) == 0
     assert json.loads((out / od.MARKER).read_text())["run_id"] != first["run_id"]
     assert sorted(os.listdir(tmp_path)) == ["g"]
+
+
+def test_match_never_overwrites_a_user_matched_parquet(tmp_path, capsys):
+    import numpy as np
+    from test_match import make_graph, make_trace
+
+    gdir = make_graph([(0, 0, 1, [(0, 0), (1000, 0)], False)]).save(tmp_path / "graph")
+    x = np.arange(100, 600, 10.0)
+    tr = make_trace(x, np.full(len(x), -2.0))
+    csv = tmp_path / "trace.csv"
+    tr.assign(ts=tr["ts"].astype("int64") / 1e6).to_csv(csv, index=False)
+    mine = tmp_path / "mine"
+    mine.mkdir()
+    (mine / "matched.parquet").write_bytes(b"my own table")
+    (mine / "notes.txt").write_text("precious")
+    before = _tree(mine)
+    rc = main(["match", "--graph", str(gdir), "--gps", str(csv), "--out", str(mine)])
+    line = _one_line_error(capsys, "match")
+    assert rc == 2 and "not written by mapfeat match" in line
+    assert _tree(mine) == before
+    # its own output is replaced; the user's files beside it stay
+    (mine / "matched.parquet").unlink()
+    for _ in range(2):
+        assert main(["match", "--graph", str(gdir), "--gps", str(csv), "--out", str(mine)]) == 0
+    assert sorted(os.listdir(mine)) == [od.MARKER, "matched.parquet", "notes.txt", "route.parquet"]
+    assert (mine / "notes.txt").read_text() == "precious"
+    # a graph folder is not a match output
+    capsys.readouterr()
+    rc = main(["match", "--graph", str(gdir), "--gps", str(csv), "--out", str(gdir)])
+    assert rc == 2 and "holds a mapfeat graph output" in _one_line_error(capsys, "match")

@@ -93,12 +93,26 @@ def write_single(result, out_dir: str | os.PathLike, drive_id: str) -> Path:
     """
     import pyarrow.parquet as pq
 
-    from mapfeat.errors import InputError
+    from mapfeat._outdir import read_marker, write_marker
+    from mapfeat.errors import InputError, OutputDirError
     from mapfeat.store import conform
 
     out = Path(out_dir)
     if out.exists() and not out.is_dir():
         raise InputError(f"{out}: exists and is not a folder")
+    # an existing matched/route file is replaced only when our marker says we wrote it
+    names = ("matched.parquet", "route.parquet")
+    marker = read_marker(out) if out.is_dir() else None
+    if marker is not None and marker["kind"] != "match":
+        raise OutputDirError(
+            f"{out}: holds a mapfeat {marker['kind']} output; choose another --out"
+        )
+    for name in names:
+        if (out / name).exists() and (marker is None or name not in marker["entries"]):
+            raise OutputDirError(
+                f"{out / name}: exists and was not written by mapfeat match; refusing to "
+                "overwrite: move it away or choose another --out"
+            )
     parent = out.parent if str(out.parent) else Path(".")
     parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=parent))
@@ -109,10 +123,12 @@ def write_single(result, out_dir: str | os.PathLike, drive_id: str) -> Path:
             tbl = conform(name, df, where=f"{out / name}.parquet")
             pq.write_table(tbl, tmp / f"{name}.parquet", compression="zstd")
         if not out.exists():
+            write_marker(tmp, "match")
             os.replace(tmp, out)
         else:
             for name in ("route", "matched"):
                 os.replace(tmp / f"{name}.parquet", out / f"{name}.parquet")
+            write_marker(out, "match", entries=names)
             shutil.rmtree(tmp, ignore_errors=True)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
