@@ -204,7 +204,9 @@ def run_demo(out: str | Path = "mapfeat-demo", quick: bool = False) -> Path:
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
-        "--out", default="mapfeat-demo", help="working folder (default ./mapfeat-demo)"
+        "--out",
+        default="mapfeat-demo",
+        help="working folder (default ./mapfeat-demo): absent, empty, or an earlier demo's",
     )
     parser.add_argument("--quick", action="store_true", help="a small run (under two minutes)")
 

@@ -13,7 +13,12 @@ HELP = "evaluate trained runs on their test split: report.md, metrics.csv and PN
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--store", required=True, help="feature store folder")
     parser.add_argument("--run", required=True, help="run folder written by `mapfeat train`")
-    parser.add_argument("--out", required=True, help="report folder to write (replaced)")
+    parser.add_argument(
+        "--out",
+        required=True,
+        help="report folder to write: absent, empty, or an earlier report (then replaced); "
+        "any other folder is refused",
+    )
     parser.add_argument(
         "--compare",
         nargs="+",
@@ -27,6 +32,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         metavar="RUN",
         help="smooth every other run with a PID loop tuned to this run's comfort",
     )
+    parser.add_argument(
+        "--truth",
+        default=None,
+        metavar="SIM",
+        help="the `mapfeat simulate` output the drives come from: adds the human's "
+        "comfort on the noise-free commands",
+    )
 
 
 def run(args: argparse.Namespace) -> int:
@@ -38,6 +50,7 @@ def run(args: argparse.Namespace) -> int:
         args.out,
         compare=tuple(args.compare),
         pid_reference=args.pid_reference,
+        truth=args.truth,
     )
     print(f"report: {res.out / 'report.md'}", file=sys.stderr)
     return 0
