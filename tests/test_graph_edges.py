@@ -110,8 +110,11 @@ def test_bad_geometry(tmp_path, geometry, msg):
         import_edges(p)
 
 
-def test_projected_crs_refused(tmp_path):
-    t = pa.table({"u": [1], "v": [2], "geometry": [shapely.to_wkb(LineString([(0, 0), (10, 0)]))]})
+def test_projected_crs_is_reprojected(tmp_path, capsys):
+    # Swiss LV95: E 2600000 N 1200000 is its origin, the old observatory of Bern,
+    # 46 57' 3.9" N 7 26' 19.1" E; 100 m east of it is 100 m of road
+    line = LineString([(2_600_000, 1_200_000), (2_600_100, 1_200_000)])
+    t = pa.table({"u": [1], "v": [2], "geometry": [shapely.to_wkb(line)]})
     md = {
         b"geo": json.dumps(
             {
@@ -129,7 +132,17 @@ def test_projected_crs_refused(tmp_path):
     }
     p = tmp_path / "e.parquet"
     pq.write_table(t.replace_schema_metadata(md), p)
-    with pytest.raises(EdgesFileError, match="not WGS84"):
+    g = import_edges(p)
+    lon, lat = g.node_lonlat[g.node_index(1)]
+    assert lat == pytest.approx(46 + 57 / 60 + 3.9 / 3600, abs=3e-5)
+    assert lon == pytest.approx(7 + 26 / 60 + 19.1 / 3600, abs=3e-5)
+    assert g.edge_length[0] == pytest.approx(100.0, rel=2e-3)  # LV95 scale error < 0.2 %
+    assert g.meta["source"]["crs"] == "EPSG:2056" and g.meta["source"]["reprojected"]
+    assert main(["graph", "--edges", str(p), "--out", str(tmp_path / "g"), "--quiet"]) == 0
+    assert "reprojected from EPSG:2056 to WGS84" in capsys.readouterr().out
+    md[b"geo"] = md[b"geo"].replace(b"EPSG:2056", b"EPSG:999999")
+    pq.write_table(t.replace_schema_metadata(md), p)
+    with pytest.raises(EdgesFileError, match="unknown CRS"):
         import_edges(p)
 
 

@@ -13,7 +13,6 @@ import datetime as _dt
 import json
 import os
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 
@@ -21,31 +20,9 @@ from mapfeat.errors import EdgesFileError, InputError
 from mapfeat.graph.config import GraphConfig
 from mapfeat.graph.roadgraph import RoadGraph
 
-__all__ = ["import_edges", "read_edges_file"]
+__all__ = ["import_edges", "import_graphml", "read_edges_file"]
 
 _LINES_SUFFIXES = (".geojsonl", ".geojsonseq", ".geojsons", ".jsonl", ".ndjson")
-_WGS84_NAMES = (
-    "EPSG:4326",
-    "OGC:CRS84",
-    "urn:ogc:def:crs:OGC:1.3:CRS84",
-    "urn:ogc:def:crs:EPSG::4326",
-)
-
-
-def _check_crs(crs: Any, path: Path) -> None:
-    if crs is None:
-        return  # GeoParquet: absent crs means OGC:CRS84
-    try:
-        from pyproj import CRS
-
-        c = CRS.from_user_input(crs)
-        ok = c.equals(CRS.from_epsg(4326), ignore_axis_order=True)
-    except Exception:  # unknown crs description
-        ok = isinstance(crs, str) and crs in _WGS84_NAMES
-    if not ok:
-        raise EdgesFileError(
-            f"{path}: geometry CRS is not WGS84 lon/lat (EPSG:4326); reproject first"
-        )
 
 
 def _features_to_frame(features: list, path: Path, what: str, geom_type: str = "LineString"):
@@ -96,12 +73,13 @@ def read_edges_file(path: str | os.PathLike, geom_type: str = "LineString"):
     -------
     pandas.DataFrame
         The properties as columns; ``geometry`` holds shapely geometries (GeoJSON) or
-        WKB bytes (GeoParquet).
+        WKB bytes (GeoParquet). ``df.attrs["crs"]`` is the file's CRS (None: WGS84
+        lon/lat, the default of both formats); :func:`import_edges` reprojects.
 
     Raises
     ------
     EdgesFileError
-        Missing or unreadable file, a CRS other than WGS84, a feature without geometry.
+        Missing or unreadable file, a feature without geometry.
     """
     p = Path(path)
     if not p.is_file():
@@ -116,13 +94,15 @@ def read_edges_file(path: str | os.PathLike, geom_type: str = "LineString"):
         except InputError as exc:
             raise EdgesFileError(str(exc)) from None
         md = table.schema.metadata or {}
+        crs = None
         if b"geo" in md:
             geo = json.loads(md[b"geo"])
-            col = geo["columns"].get(geo["primary_column"], {})
-            _check_crs(col.get("crs"), p)
+            crs = geo["columns"].get(geo["primary_column"], {}).get("crs")
         if "geometry" not in table.column_names:
             raise EdgesFileError(f"{p}: missing required column 'geometry'")
-        return table.to_pandas()
+        df = table.to_pandas()
+        df.attrs["crs"] = crs  # absent: OGC:CRS84
+        return df
     try:
         text = p.read_text(encoding="utf-8")
     except (OSError, UnicodeDecodeError) as exc:
@@ -156,61 +136,210 @@ def read_edges_file(path: str | os.PathLike, geom_type: str = "LineString"):
         return _features_to_frame([doc], p, "feature", geom_type)
     if doc.get("type") != "FeatureCollection" or not isinstance(doc.get("features"), list):
         raise EdgesFileError(f"{p}: GeoJSON must be a FeatureCollection of {geom_type}s")
-    crs = (doc.get("crs") or {}).get("properties", {}).get("name")
-    if crs:
-        _check_crs(crs, p)
-    return _features_to_frame(doc["features"], p, "feature", geom_type)
+    crs = (doc.get("crs") or {}).get("properties", {}).get("name")  # GDAL writes one
+    df = _features_to_frame(doc["features"], p, "feature", geom_type)
+    df.attrs["crs"] = crs
+    return df
+
+
+_OGR_SUFFIXES = (".shp", ".gpkg", ".fgb", ".gml", ".sqlite", ".zip", ".gdb", ".tab", ".kml")
+
+
+def _read_any(p: Path, layer: str | None, geom_type: str):
+    """(DataFrame, crs, format) of GeoParquet, GeoJSON(L) or any GDAL file."""
+    if not p.exists():
+        raise EdgesFileError(f"{p}: no such file")
+    ogr = p.is_dir() or p.name.lower().endswith(_OGR_SUFFIXES)
+    if not ogr and p.is_file():
+        with open(p, "rb") as fh:
+            head = fh.read(16)
+        ogr = head.startswith(b"SQLite format 3") or head[:4] == b"\x00\x00\x27\x0a"
+    if ogr:
+        from mapfeat.graph.formats import read_vector
+
+        df, crs, layer = read_vector(p, layer, geom_type)
+        fmt = {"gpkg": "gpkg", "shp": "shapefile"}.get(p.suffix.lower().lstrip("."), "ogr")
+        return df, crs, fmt, layer
+    if layer is not None:
+        raise EdgesFileError(f"{p}: --layer is for GeoPackage and other multi-layer files")
+    df = read_edges_file(p, geom_type=geom_type)
+    fmt = "geoparquet" if _is_parquet(p) else "geojson"
+    return df, df.attrs.get("crs"), fmt, None
+
+
+def _is_parquet(p: Path) -> bool:
+    with open(p, "rb") as fh:
+        return fh.read(4) == b"PAR1"
 
 
 def import_edges(
     path: str | os.PathLike,
     config: GraphConfig | None = None,
     nodes: str | os.PathLike | None = None,
+    *,
+    layer: str | None = None,
+    nodes_layer: str | None = None,
 ) -> RoadGraph:
     """Build a graph from an external edges file (``mapfeat graph --edges``).
 
     Parameters
     ----------
     path
-        The edges file (see :func:`read_edges_file`).
+        The edges: GeoParquet, GeoJSON, GeoJSON lines (see :func:`read_edges_file`), a
+        shapefile, a GeoPackage or another file GDAL reads (pyogrio), in any CRS
+        (reprojected to WGS84). Our columns or osmnx's (``ox.graph_to_gdfs``,
+        ``ox.save_graph_geopackage``): see :func:`mapfeat.graph.formats.normalize_edges`.
     config
         Speed-limit defaults for edges without ``maxspeed_kmh``.
     nodes
-        Optional nodes file (``node_id``, point geometry or ``lon``/``lat``, tag booleans).
+        Optional nodes file (``node_id`` or osmnx ``osmid``; a point geometry, ``lon``/
+        ``lat`` or ``x``/``y``; tag booleans or the OSM ``highway`` tag). Without it, a
+        GeoPackage's ``nodes`` layer is read where there is one.
+    layer, nodes_layer
+        Layer names in multi-layer files (default: ``edges`` / ``nodes``, or the only
+        layer of the right geometry type).
 
     Returns
     -------
     RoadGraph
         The graph. Edge ids of the file are kept exactly; rows with ``oneway`` false get
         a reverse edge with a new id (``max(edge_id) + 1, ...`` in row order) unless
-        their reverse is already a row. Missing ``length_m`` is computed, missing
-        ``edge_id`` assigned (row number).
+        their reverse is already a row (osmnx tables list every direction: nothing is
+        added). Missing ``length_m`` is computed, missing ``edge_id`` assigned (row
+        number). ``meta["source"]`` records the format, layer, CRS and the columns not
+        used.
 
     Raises
     ------
     EdgesFileError
-        Unreadable file, missing ``u``/``v``/``geometry``, bad geometry or ids.
+        Unreadable file, unknown CRS, missing ``u``/``v``/``geometry``, bad geometry or
+        ids.
     EmptyGraphError
         No edge.
     """
-    import mapfeat
+    config = config or GraphConfig()
+    p = Path(path)
+    df, crs, fmt, layer = _read_any(p, layer, "LineString")
+    ndf, ncrs, nsrc, nlayer = None, None, None, None
+    if nodes is not None:
+        nsrc = Path(nodes)
+        ndf, ncrs, _, nlayer = _read_any(nsrc, nodes_layer, "Point")
+    elif fmt == "gpkg":
+        import pyogrio
+
+        if "nodes" in [str(n) for n, _ in pyogrio.list_layers(p)]:
+            nsrc = p
+            ndf, ncrs, _, nlayer = _read_any(p, nodes_layer or "nodes", "Point")
+    source = {
+        "path": str(p.resolve()),
+        "kind": "edges",
+        "format": fmt,
+        "layer": layer,
+        "nodes_path": None if nsrc is None else str(nsrc.resolve()),
+        "nodes_layer": nlayer,
+        "bytes": p.stat().st_size if p.is_file() else None,
+    }
+    return _build(df, crs, ndf, ncrs, config, str(p), source, graphml=False)
+
+
+def import_graphml(path: str | os.PathLike, config: GraphConfig | None = None) -> RoadGraph:
+    """Build a graph from a GraphML file as osmnx writes it (``mapfeat graph --graphml``).
+
+    Parameters
+    ----------
+    path
+        ``ox.save_graphml`` output: nodes with ``x``, ``y`` (and ``highway``,
+        ``street_count``), edges with ``osmid``, ``highway``, ``name``, ``oneway``,
+        ``maxspeed``, ``lanes``, ``length``, ``geometry`` (WKT), ``reversed``; the graph's
+        ``crs`` (a projected graph is reprojected to WGS84).
+    config
+        Speed-limit defaults.
+
+    Returns
+    -------
+    RoadGraph
+        The graph: node ids are the GraphML node ids (OSM ids), every GraphML edge is a
+        directed edge (a directed graph lists both directions of a two-way road; an
+        undirected one gets both), ``edge_id`` = the edge's position in the file.
+
+    Raises
+    ------
+    EdgesFileError
+        Unreadable, unsafe or non-GraphML file, missing node coordinates.
+    EmptyGraphError
+        No edge.
+    """
+    from mapfeat.errors import EmptyGraphError
+    from mapfeat.graph.formats import read_graphml
 
     config = config or GraphConfig()
     p = Path(path)
-    df = read_edges_file(p)
-    ndf = None
-    if nodes is not None:
-        ndf = read_edges_file(nodes, geom_type="Point")
+    edges, nodes, graph = read_graphml(p)
+    if not len(edges):
+        raise EmptyGraphError(f"{p}: GraphML without edges")
+    if not graph.get("directed", True):
+        edges["oneway"] = False  # undirected: both directions
+    source = {
+        "path": str(p.resolve()),
+        "kind": "graphml",
+        "format": "graphml",
+        "created_with": graph.get("created_with"),
+        "bytes": p.stat().st_size,
+    }
+    return _build(
+        edges, graph.get("crs"), nodes, graph.get("crs"), config, str(p), source,
+        graphml=graph.get("directed", True),
+    )  # fmt: skip
+
+
+def _build(df, crs, ndf, ncrs, config, where: str, source: dict, *, graphml: bool):
+    """Columns mapped, CRS reprojected, geometry oriented, then ``from_tables``."""
+    import mapfeat
+    from mapfeat.graph.formats import (
+        crs_name,
+        crs_of,
+        geoms_to_wgs84,
+        is_osmnx_layout,
+        normalize_edges,
+        normalize_nodes,
+        to_wgs84,
+    )
+    from mapfeat.graph.roadgraph import _to_shapely
+
     rows = len(df)
-    g = RoadGraph.from_tables(df, ndf, config=config, source=str(p))
+    osmnx = graphml or is_osmnx_layout(df.columns)
+    df, unused = normalize_edges(df, where)
+    c = crs_of(crs, where)
+    if c is not None and "geometry" in df.columns and rows:
+        df["geometry"] = geoms_to_wgs84(c, _to_shapely(df["geometry"].to_numpy(object), where))
+    unused_nodes: list[str] = []
+    if ndf is not None:
+        if graphml and "x" in ndf.columns:  # x/y are in the graph's CRS; lon/lat extra
+            ndf = ndf.drop(columns=[k for k in ("lon", "lat") if k in ndf.columns])
+        ndf, unused_nodes = normalize_nodes(ndf, where if graphml else source["nodes_path"])
+        nc = crs_of(ncrs, where)
+        if nc is not None:
+            if "lon" in ndf.columns:
+                ndf["lon"], ndf["lat"] = to_wgs84(nc, ndf["lon"], ndf["lat"])
+            else:
+                ndf["geometry"] = geoms_to_wgs84(
+                    nc, _to_shapely(ndf["geometry"].to_numpy(object), "nodes")
+                )
+    flipped = 0
+    if osmnx and ndf is not None and rows:
+        df, flipped = _orient(df, ndf)
+    g = RoadGraph.from_tables(df, ndf, config=config, add_reverse=not osmnx, source=where)
+    source = {
+        **source,
+        "crs": None if c is None else crs_name(c),
+        "reprojected": c is not None,
+        "layout": "osmnx" if osmnx else "mapfeat",
+        "unused_edge_columns": unused,
+        "unused_node_columns": unused_nodes,
+    }
     g.meta.update(
         {
-            "source": {
-                "path": str(p.resolve()),
-                "kind": "edges",
-                "nodes_path": None if nodes is None else str(Path(nodes).resolve()),
-                "bytes": p.stat().st_size,
-            },
+            "source": source,
             "built_at": _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds"),
             "mapfeat_version": mapfeat.__version__,
             "defaults": {
@@ -219,12 +348,58 @@ def import_edges(
                 "speed_limit_kmh_for_maxspeed_none": config.no_limit_kmh,
             },
             "edge_id_rule": (
-                "edge ids of the file kept; rows with oneway false and no reverse row got a "
-                "reverse edge with id max(edge_id)+1, +2, ... in row order"
+                "edge ids of the file kept (row numbers where it has none); rows with "
+                "oneway false and no reverse row got a reverse edge with id max(edge_id)+1, "
+                "+2, ... in row order (osmnx: every direction is a row, none added); pieces "
+                "of cut loops and parallel roads after those"
             ),
         }
     )
-    g.meta["counts"]["input_rows"] = int(rows)
     by_splits = int(g.meta["counts"].get("edges_added_by_splits", 0))
+    g.meta["counts"]["input_rows"] = int(rows)
     g.meta["counts"]["reverse_edges_added"] = int(g.n_edges - rows - by_splits)
+    g.meta["counts"]["geometries_reversed"] = int(flipped)
     return g
+
+
+def _orient(df, ndf):
+    """Reverse geometries drawn from ``v`` to ``u`` (seen in older osmnx exports)."""
+    import shapely
+
+    from mapfeat.graph.roadgraph import _to_shapely
+
+    geoms = _to_shapely(df["geometry"].to_numpy(object), "edges")
+    if "lon" in ndf.columns:
+        ll = ndf[["lon", "lat"]].to_numpy(float)
+    else:
+        ll = shapely.get_coordinates(_to_shapely(ndf["geometry"].to_numpy(object), "nodes"))
+    ids = pd_ids(ndf["node_id"])
+    order = np.argsort(ids)
+    sid = ids[order]
+
+    def at(col):
+        q = pd_ids(df[col])
+        k = np.clip(np.searchsorted(sid, q), 0, max(sid.size - 1, 0))
+        ok = sid[k] == q if sid.size else np.zeros(q.size, bool)
+        return ll[order[k]], ok
+
+    pu, oku = at("u")
+    pv, okv = at("v")
+    first = shapely.get_coordinates(shapely.get_point(geoms, 0))
+    last = shapely.get_coordinates(shapely.get_point(geoms, -1))
+    d_keep = np.hypot(*(first - pu).T) + np.hypot(*(last - pv).T)
+    d_flip = np.hypot(*(first - pv).T) + np.hypot(*(last - pu).T)
+    flip = oku & okv & (d_flip < d_keep)
+    if flip.any():
+        geoms = geoms.copy()
+        geoms[flip] = shapely.reverse(geoms[flip])
+        df = df.copy()
+        df["geometry"] = geoms
+    return df, int(flip.sum())
+
+
+def pd_ids(col) -> np.ndarray:
+    """int64 ids of a column (ints, floats or numeric strings)."""
+    import pandas as pd
+
+    return pd.to_numeric(col, errors="coerce").fillna(-(2**62)).to_numpy(np.int64)
