@@ -99,22 +99,20 @@ class _Stages:
 
 
 def pipeline_configs() -> list[Path]:
-    """The five Table-1 configs ``pipelines/model*.toml``, in model order.
+    """The five Table-1 configs bundled with the package (``mapfeat/pipelines/model*.toml``).
+
+    The repository's top-level ``pipelines/`` holds the same files for users to copy and
+    edit; a test keeps the two identical.
 
     Returns
     -------
     list of pathlib.Path
-        The config files.
+        The config files, in model order.
     """
-    here = Path(__file__).resolve()
-    for root in (here.parents[1], Path.cwd()):
-        found = sorted((root / "pipelines").glob("model*.toml"))
-        if found:
-            return found
-    raise ConfigError(
-        f"no pipelines/model*.toml found beside {here.parents[1]} or in {Path.cwd()}: "
-        "run the demo from a mapfeat checkout"
-    )
+    found = sorted((Path(__file__).resolve().parent / "pipelines").glob("model*.toml"))
+    if not found:
+        raise ConfigError(f"no model*.toml in {Path(__file__).resolve().parent / 'pipelines'}")
+    return found
 
 
 def _cli(argv: list[str]) -> None:
