@@ -466,3 +466,28 @@ def test_verify_store_api_counts(derived_store):
 
     checked, findings = verify_store(derived_store)
     assert checked == 2 * 4 and findings == []
+
+
+def test_open_store_verify_leaves_out_a_rotten_partition(capsys, tmp_path):
+    store = Store(tmp_path)
+    for d in ("a", "b"):
+        store.write("gps", d, gps_frame(2000), {"fingerprint": "f"})
+    path = Path(store.path("gps", "a"))
+    lat = page_ranges(path)[2]  # the lat column chunk
+    rng = random.Random(5)
+    for _ in range(20):  # a flip that changes a latitude, which DuckDB reads silently
+        bad, _ = flip(path.read_bytes(), [lat], rng)
+        path.write_bytes(bad)
+        try:
+            silent = open_store(tmp_path).execute("SELECT count(*) FROM gps").fetchone()
+        except Exception:  # noqa: BLE001 - this flip broke the page: try another
+            store.write("gps", "a", gps_frame(2000), {"fingerprint": "f"})
+            continue
+        break
+    assert silent == (4000,)
+    capsys.readouterr()
+    con = open_store(tmp_path, verify=True)
+    assert con.execute("SELECT DISTINCT drive_id FROM gps").fetchall() == [("b",)]
+    assert "gps/drive_id=a (content hash mismatch" in capsys.readouterr().err
+    stages = con.execute("SELECT stage, drive_id FROM errors").fetchall()
+    assert stages == [("quarantine_gps", "a")]

@@ -804,7 +804,8 @@ class Store:
 
 def _parquet_bytes(tbl: pa.Table) -> bytes:
     """The Parquet file of ``tbl``: zstd, statistics, and a CRC-32 on every page, so that
-    a flipped bit in a data page fails the read (pyarrow and DuckDB check them)."""
+    a flipped bit in a data page fails :meth:`Store.read` (pyarrow checks them; DuckDB
+    does not, which is why ``mapfeat verify`` quarantines what it finds)."""
     buf = pa.BufferOutputStream()
     pq.write_table(
         tbl,

@@ -210,11 +210,16 @@ def _quarantined(root: Path | RemoteRoot) -> dict[tuple[str, str], str]:
         return {}
 
 
-def _view_sqls(con, root: Path | RemoteRoot) -> tuple[dict[str, str], dict[str, bool], list]:
+def _view_sqls(
+    con, root: Path | RemoteRoot, verify: bool = False
+) -> tuple[dict[str, str], dict[str, bool], list]:
     """SQL of every table's view, which tables have data, and what was left out:
     ``[(table, drive_id, why, damaged)]``."""
     import duckdb
 
+    from mapfeat.store.store import Store
+
+    store = Store(root.uri if isinstance(root, RemoteRoot) else root) if verify else None
     quarantined = _quarantined(root)
     kept: dict[str, set[str]] = {}
     sqls: dict[str, str] = {}
@@ -228,6 +233,8 @@ def _view_sqls(con, root: Path | RemoteRoot) -> tuple[dict[str, str], dict[str, 
                 drop[path] = (drive, f"quarantined: {why}", False)
                 continue
             why = None if isinstance(root, RemoteRoot) else _tail_problem(path)
+            if why is None and store is not None and table != "errors":
+                why = store.check(table, drive)  # content hash (or page CRCs): reads it all
             if why is not None:
                 drop[path] = (drive, why, True)
         names = dict((p, d) for d, p in parts)
@@ -298,6 +305,7 @@ def create_views(
     can_tolerance_s: float = CAN_TOLERANCE_S,
     frame_tolerance_s: float = FRAME_TOLERANCE_S,
     warn: bool = True,
+    verify: bool = False,
 ) -> list[tuple[str, str, str]]:
     """(Re)create every view of the store ``root`` on the DuckDB connection ``con``.
 
@@ -320,6 +328,11 @@ def create_views(
         Oldest frame (seconds before ``ts``) that ``samples`` still joins.
     warn
         Print one line on stderr when something is left out.
+    verify
+        Also check every partition's bytes (:meth:`~mapfeat.store.Store.check`: its
+        SHA-256 against the sidecar) and leave out the damaged ones. DuckDB does not
+        check Parquet page checksums, so without this (or a ``mapfeat verify`` run, which
+        quarantines) a flipped bit in a data page can reach a query. Reads the whole store.
 
     Returns
     -------
@@ -332,7 +345,7 @@ def create_views(
         root = RemoteRoot(str(root))
     else:
         root = Path(root).resolve()
-    sqls, have, left_out = _view_sqls(con, root)
+    sqls, have, left_out = _view_sqls(con, root, verify)
     quarantined = {("quarantine_" + t, d) for t, d in _quarantined(root)}
     sqls["errors"] = _errors_sql(sqls["errors"], left_out, quarantined)
     for table in TABLES:
@@ -481,8 +494,13 @@ def open_store(
     threads: int | None = None,
     temp_directory: str | os.PathLike[str] | None = None,
     setup_sql: Sequence[str] = (),
+    verify: bool = False,
 ):
     """Open an in-memory DuckDB connection with the store's views.
+
+    Partitions that are truncated, quarantined (``mapfeat verify`` found them damaged) or
+    whose recorded inputs are gone are left out of the views, with one warning line on
+    stderr (see :func:`create_views`).
 
     Parameters
     ----------
@@ -505,6 +523,9 @@ def open_store(
         Statements run first (e.g. ``CREATE SECRET`` for an object store). For an
         object-store root the ``httpfs`` extension is loaded and, when no S3 secret
         exists yet, one is created from the AWS credential chain (best effort).
+    verify
+        Check every partition's content hash first and leave out damaged ones (reads the
+        whole store; see :func:`create_views`).
 
     Returns
     -------
@@ -537,7 +558,11 @@ def open_store(
         if threads is not None:
             con.execute(f"SET threads = {int(threads)}")
         create_views(
-            con, rootp, can_tolerance_s=can_tolerance_s, frame_tolerance_s=frame_tolerance_s
+            con,
+            rootp,
+            can_tolerance_s=can_tolerance_s,
+            frame_tolerance_s=frame_tolerance_s,
+            verify=verify,
         )
         if sandbox:
             if remote is not None:
