@@ -228,7 +228,7 @@ def test_graphml_as_osmnx_writes_it(tmp_path, capsys):
     assert main(["graph", "--graphml", str(p), "--out", str(out), "--quiet"]) == 0
     text = capsys.readouterr().out
     assert "5 nodes, 7 directed edges" in text and "1 traffic signals, 1 crossings" in text
-    assert "read 7 osmnx layout (every direction a row) from graphml, WGS84" in text
+    assert "read 7 rows (every direction a row) from graphml, WGS84" in text
     # every attribute not used is named, on one line
     unused = [ln for ln in text.splitlines() if "columns not used" in ln]
     assert unused == [
@@ -368,3 +368,33 @@ def test_geopackage_layers(tmp_path):
     assert g.n_edges == 7 and g.meta["source"]["layer"] == "roads"
     with pytest.raises(EdgesFileError, match="no layer 'streets'"):
         import_edges(p, layer="streets")
+
+
+def test_osmnx_geoparquet_keeps_its_index(tmp_path):
+    # Arrow refuses columns mixing lists and scalars, so osmnx users write the list
+    # columns as strings; GeoPandas stores the (u, v, key) and osmid indexes as columns
+    nodes, edges = osmnx_gdfs()
+    import pyarrow as pa
+
+    with pytest.raises((pa.ArrowInvalid, pa.ArrowTypeError)):
+        edges.to_parquet(tmp_path / "x.parquet")
+    for c in ("osmid", "highway", "name", "maxspeed"):
+        edges[c] = edges[c].astype(str)
+    edges.to_parquet(tmp_path / "edges.parquet")
+    nodes.to_parquet(tmp_path / "nodes.parquet")
+    g = import_edges(tmp_path / "edges.parquet", nodes=tmp_path / "nodes.parquet")
+    check_network(g)
+    assert g.meta["source"]["unused_edge_columns"] == ["key", "lanes", "reversed"]
+    assert g.meta["source"]["unused_node_columns"] == ["street_count"]
+
+
+def test_list_values_given_to_from_tables():
+    import pandas as pd
+    import shapely
+
+    line = shapely.LineString([(8.0, 47.0), (8.001, 47.0)])
+    df = pd.DataFrame(
+        {"u": [1], "v": [2], "highway": [["primary", "secondary"]], "geometry": [line]}
+    )
+    g = RoadGraph.from_tables(df)
+    assert g.edge_highway.tolist() == ["primary", "primary"]

@@ -7,7 +7,7 @@ and the edge-id rule of imports.
 from __future__ import annotations
 
 from mapfeat.graph.config import GraphConfig
-from mapfeat.graph.edges import import_edges, read_edges_file
+from mapfeat.graph.edges import import_edges, import_graphml, read_edges_file
 from mapfeat.graph.kubicka import read_kubicka_graph
 from mapfeat.graph.maxspeed import parse_maxspeed
 from mapfeat.graph.osm import build_graph
@@ -19,6 +19,7 @@ __all__ = [
     "GraphConfig",
     "build_graph",
     "import_edges",
+    "import_graphml",
     "read_edges_file",
     "read_kubicka_graph",
     "parse_maxspeed",

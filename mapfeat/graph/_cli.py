@@ -89,7 +89,8 @@ def run(args: argparse.Namespace) -> int:
     if src.get("kind") in ("edges", "graphml"):
         what = f"{src.get('format')}" + (f" layer {src['layer']!r}" if src.get("layer") else "")
         crs = f", reprojected from {src['crs']} to WGS84" if src.get("reprojected") else ", WGS84"
-        lay = "osmnx layout (every direction a row)" if src.get("layout") == "osmnx" else "rows"
+        every = src.get("layout") == "every direction a row"
+        lay = "rows (every direction a row)" if every else "rows"
         print(
             f"  read {c.get('input_rows')} {lay} from {what}{crs}; "
             f"{c.get('reverse_edges_added', 0)} reverse edges added"

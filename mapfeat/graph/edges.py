@@ -101,6 +101,8 @@ def read_edges_file(path: str | os.PathLike, geom_type: str = "LineString"):
         if "geometry" not in table.column_names:
             raise EdgesFileError(f"{p}: missing required column 'geometry'")
         df = table.to_pandas()
+        if any(n is not None for n in df.index.names):  # GeoPandas writes its index too:
+            df = df.reset_index()  # osmnx's edges are indexed by (u, v, key)
         df.attrs["crs"] = crs  # absent: OGC:CRS84
         return df
     try:
@@ -239,7 +241,7 @@ def import_edges(
         "nodes_layer": nlayer,
         "bytes": p.stat().st_size if p.is_file() else None,
     }
-    return _build(df, crs, ndf, ncrs, config, str(p), source, graphml=False)
+    return _build(df, crs, ndf, ncrs, config, str(p), source, graphml=False, every_direction=None)
 
 
 def import_graphml(path: str | os.PathLike, config: GraphConfig | None = None) -> RoadGraph:
@@ -286,14 +288,19 @@ def import_graphml(path: str | os.PathLike, config: GraphConfig | None = None) -
         "created_with": graph.get("created_with"),
         "bytes": p.stat().st_size,
     }
+    directed = bool(graph.get("directed", True))
     return _build(
         edges, graph.get("crs"), nodes, graph.get("crs"), config, str(p), source,
-        graphml=graph.get("directed", True),
+        graphml=True, every_direction=directed,
     )  # fmt: skip
 
 
-def _build(df, crs, ndf, ncrs, config, where: str, source: dict, *, graphml: bool):
-    """Columns mapped, CRS reprojected, geometry oriented, then ``from_tables``."""
+def _build(df, crs, ndf, ncrs, config, where: str, source: dict, *, graphml, every_direction):
+    """Columns mapped, CRS reprojected, geometry oriented, then ``from_tables``.
+
+    ``every_direction``: the table lists each direction of travel as a row (a directed
+    GraphML, an osmnx export), so no reverse edge is added; None: detect osmnx columns.
+    """
     import mapfeat
     from mapfeat.graph.formats import (
         crs_name,
@@ -307,7 +314,7 @@ def _build(df, crs, ndf, ncrs, config, where: str, source: dict, *, graphml: boo
     from mapfeat.graph.roadgraph import _to_shapely
 
     rows = len(df)
-    osmnx = graphml or is_osmnx_layout(df.columns)
+    osmnx = is_osmnx_layout(df.columns) if every_direction is None else every_direction
     df, unused = normalize_edges(df, where)
     c = crs_of(crs, where)
     if c is not None and "geometry" in df.columns and rows:
@@ -333,7 +340,7 @@ def _build(df, crs, ndf, ncrs, config, where: str, source: dict, *, graphml: boo
         **source,
         "crs": None if c is None else crs_name(c),
         "reprojected": c is not None,
-        "layout": "osmnx" if osmnx else "mapfeat",
+        "layout": "every direction a row" if osmnx else "two-way rows get a reverse",
         "unused_edge_columns": unused,
         "unused_node_columns": unused_nodes,
     }

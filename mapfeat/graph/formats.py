@@ -33,6 +33,8 @@ __all__ = [
     "crs_of",
     "to_wgs84",
     "EDGE_COLUMNS",
+    "as_list",
+    "first_value",
 ]
 
 #: The edge columns the import uses (``RoadGraph.from_tables``).
@@ -81,7 +83,8 @@ def _is_missing(v: Any) -> bool:
     return v is None or (isinstance(v, float) and math.isnan(v))
 
 
-def _first(value: Any) -> Any:
+def first_value(value: Any) -> Any:
+    """The first present element of a list value; any other value as it is."""
     items = as_list(value)
     if items is None:
         return value
@@ -160,14 +163,14 @@ def normalize_edges(df, source: str):
             if dst == "maxspeed_kmh":
                 df[dst] = _map(df[src], _lowest_kmh).astype(float)
             elif dst == "osm_way_id":
-                df[dst] = _map(df[src], lambda v, c=src: _int_or_none(_first(v), source, c))
+                df[dst] = _map(df[src], lambda v, c=src: _int_or_none(first_value(v), source, c))
             else:
-                df[dst] = _map(df[src], _first)
+                df[dst] = _map(df[src], first_value)
     if "maxspeed_kmh" in df.columns and not pd.api.types.is_numeric_dtype(df["maxspeed_kmh"]):
         df["maxspeed_kmh"] = _map(df["maxspeed_kmh"], _lowest_kmh).astype(float)
     for col in ("highway", "name", "osm_way_id", "edge_id", "length_m"):
         if col in df.columns and _has_lists(df[col]):
-            df[col] = _map(df[col], _first)
+            df[col] = _map(df[col], first_value)
     if "oneway" in df.columns and _has_lists(df["oneway"]):
         df["oneway"] = _map(df["oneway"], _any_true)
     unused = [c for c in df.columns if c not in EDGE_COLUMNS and c not in used_src]

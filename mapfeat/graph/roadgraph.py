@@ -334,7 +334,13 @@ def _object_column(df, name: str) -> np.ndarray | None:
 
     if name not in df.columns:
         return None
-    codes, uniques = pd.factorize(df[name], use_na_sentinel=True)
+    try:
+        codes, uniques = pd.factorize(df[name], use_na_sentinel=True)
+    except TypeError:  # list values (osmnx merged ways): the first, as the importers do
+        from mapfeat.graph.formats import first_value
+
+        col = pd.Series([first_value(v) for v in df[name].to_numpy(dtype=object)], dtype=object)
+        codes, uniques = pd.factorize(col, use_na_sentinel=True)
     table = np.empty(len(uniques) + 1, dtype=object)  # last slot: None for missing
     table[:-1] = [str(u) for u in uniques]  # one object per distinct value (memory)
     table[-1] = None
