@@ -157,10 +157,12 @@ def run(args: argparse.Namespace) -> int:
         if not args.out:
             raise InputError("--gps needs --out OUTDIR")
         from mapfeat.graph import RoadGraph
-        from mapfeat.io import read_gps
+        from mapfeat.io import notes, read_gps
         from mapfeat.match.trace import Matcher
 
         df, counts = read_gps(args.gps)
+        for note in notes(counts, str(args.gps)):  # epoch unit, zone, dropped years, no times
+            print(f"match: note: {note}", file=sys.stderr)
         can = None
         if args.can is not None:
             from mapfeat.io import read_can
