@@ -489,3 +489,45 @@ def test_ingest_suggests_a_safe_drive_id(tmp_path, capsys):
     rc, _, err = _ingest(capsys, tmp_path / "src", tmp_path / "store")
     assert rc == 1
     assert "rename the folder, e.g. to 'b0c9d2329ad1606b_2018-08-02--08-34-47--40'" in err
+
+
+def test_match_gps_prints_dropped_years_with_the_row(tmp_path, capsys):
+    import shapely
+
+    from mapfeat.cli import main
+    from mapfeat.graph import RoadGraph
+
+    road = shapely.LineString([(8.5, 47.4), (8.51, 47.4)])
+    graph = RoadGraph.from_tables(
+        pd.DataFrame(
+            [
+                {
+                    "edge_id": 0,
+                    "u": 0,
+                    "v": 1,
+                    "geometry": road,
+                    "oneway": False,
+                    "highway": "primary",
+                }
+            ]
+        )
+    )
+    graph.save(tmp_path / "g")
+    pts = [(0, "2020-01-01T00:00:00Z"), (1, "2150-01-01T00:00:00Z"), (2, "2020-01-01T00:00:02Z")]
+    trk = "".join(
+        f'<trkpt lat="47.4" lon="{8.5 + 0.0002 * (i + 1)}"><time>{t}</time></trkpt>' for i, t in pts
+    )
+    gpx = tmp_path / "f.gpx"
+    gpx.write_text(f"<gpx><trk><trkseg>{trk}</trkseg></trk></gpx>")
+    argv = [
+        "match",
+        "--graph",
+        str(tmp_path / "g"),
+        "--gps",
+        str(gpx),
+        "--out",
+        str(tmp_path / "o"),
+    ]
+    assert main(argv) == 0
+    err = capsys.readouterr().err
+    assert f"match: note: {gpx}: row 2: 1 time(s) before 1970 or after 2100 dropped" in err
