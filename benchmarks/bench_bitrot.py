@@ -67,7 +67,11 @@ def _same(a: pd.DataFrame, b: pd.DataFrame) -> bool:
     return all(a[c].equals(b[c]) for c in a.columns)
 
 
-def _trial(store: Store, path: Path, good: bytes, ranges, rng, base: pd.DataFrame) -> dict:
+def _duck(path: Path):
+    return duckdb.connect().sql(f"SELECT * FROM read_parquet('{path}')").to_arrow_table()
+
+
+def _trial(store: Store, path: Path, good: bytes, ranges, rng, base: pd.DataFrame, ref) -> dict:
     a, b = rng.choice(ranges)
     pos = rng.randrange(a, b)
     bad = bytearray(good)
@@ -80,9 +84,7 @@ def _trial(store: Store, path: Path, good: bytes, ranges, rng, base: pd.DataFram
     except StoreError:
         out["read"] = "raises"
     try:
-        got = duckdb.sql(f"SELECT * FROM read_parquet('{path}')").df()
-        same = got["lat"].equals(base["lat"]) and got["lon"].equals(base["lon"])
-        out["duckdb"] = "same" if same and len(got) == len(base) else "silent"
+        out["duckdb"] = "same" if _duck(path).equals(ref) else "silent"
     except duckdb.Error:
         out["duckdb"] = "raises"
     out["check"] = store.check("gps", "d") is not None
@@ -107,11 +109,12 @@ def run(flips: int, rows: int, seed: int) -> dict[str, dict[str, int]]:
             if label == "before":
                 _old_style(store, path, base)
             good = path.read_bytes()
+            ref = _duck(path)
             ranges = _ranges(path)
             rng = random.Random(seed)
             counts: dict[str, int] = {}
             for _ in range(flips):
-                r = _trial(store, path, good, ranges, rng, base)
+                r = _trial(store, path, good, ranges, rng, base, ref)
                 for k in ("read", "duckdb"):
                     counts[f"{k} {r[k]}"] = counts.get(f"{k} {r[k]}", 0) + 1
                 for k in ("check", "verify"):

@@ -11,6 +11,12 @@ schema's columns and types.
 ``can_tolerance_s``, default 0.2 s) and with the latest camera frame at or before ``ts``
 (``frame_ts``; NULL when older than ``frame_tolerance_s``, default 1.0 s). The scenario
 views ``scenario_a|b|c`` filter ``samples``.
+
+A partition that cannot be read (truncated), that is quarantined in ``errors`` (found
+damaged by ``mapfeat verify``), or whose recorded input partitions are gone, is left out
+of the views with one warning line on stderr; a damaged one also shows as an ``errors``
+row (stage ``quarantine_<table>``). One bad file never stops the rest of the store from
+being read.
 """
 
 from __future__ import annotations
