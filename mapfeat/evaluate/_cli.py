@@ -32,6 +32,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         metavar="RUN",
         help="smooth every other run with a PID loop tuned to this run's comfort",
     )
+    parser.add_argument(
+        "--truth",
+        default=None,
+        metavar="SIM",
+        help="the `mapfeat simulate` output the drives come from: adds the human's "
+        "comfort on the noise-free commands",
+    )
 
 
 def run(args: argparse.Namespace) -> int:
@@ -43,6 +50,7 @@ def run(args: argparse.Namespace) -> int:
         args.out,
         compare=tuple(args.compare),
         pid_reference=args.pid_reference,
+        truth=args.truth,
     )
     print(f"report: {res.out / 'report.md'}", file=sys.stderr)
     return 0

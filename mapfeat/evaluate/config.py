@@ -54,6 +54,15 @@ class EvalConfig:
         Moments (rows of frames) of the qualitative figure.
     qual_offsets_s
         Frame offsets of each moment (t, t + 1 s, t + 2 s).
+    boot_block_s
+        Block length (s) of the block bootstrap of the differences' intervals (at
+        least 10 s: steps closer than that are strongly correlated).
+    boot_n
+        Bootstrap replicates.
+    boot_seed
+        Seed of the block resamples, so that a report is reproducible.
+    boot_level
+        Coverage of the intervals (0.95).
     """
 
     step_s: float = 0.1
@@ -75,6 +84,10 @@ class EvalConfig:
     pid_tolerance: float = 0.05
     qual_moments: int = 3
     qual_offsets_s: tuple[float, ...] = (0.0, 1.0, 2.0)
+    boot_block_s: float = 10.0
+    boot_n: int = 2000
+    boot_seed: int = 0
+    boot_level: float = 0.95
 
     def __post_init__(self) -> None:
         from mapfeat.errors import ConfigError
@@ -86,6 +99,11 @@ class EvalConfig:
             )
         if self.h_window < 2:
             raise ConfigError(f"EvalConfig: h_window must be >= 2, got {self.h_window}")
+        if not self.boot_block_s >= 10.0 or self.boot_n < 100 or not 0 < self.boot_level < 1:
+            raise ConfigError(
+                f"EvalConfig: boot_block_s={self.boot_block_s} must be >= 10 s, boot_n="
+                f"{self.boot_n} >= 100 and boot_level={self.boot_level} in (0, 1)"
+            )
         if self.h_clusters < 1:
             raise ConfigError(f"EvalConfig: h_clusters must be >= 1, got {self.h_clusters}")
 

@@ -4,7 +4,8 @@ A *predictions table* is a DataFrame with one row per 0.1 s step of the evaluati
 ``drive_id``, ``ts`` (``datetime64[us, UTC]``), ``steering_pred``, ``speed_pred``,
 ``steering_true``, ``speed_true`` (degrees of steering-wheel angle, km/h; the targets are
 the human values at t + 0.5 s) and optionally ``steering_pred_1s``, ``speed_pred_1s``,
-``steering_true_1s``, ``speed_true_1s`` and ``segment``.
+``steering_true_1s``, ``speed_true_1s``, ``segment`` and the noise-free human values
+``steering_true_noise_free``, ``speed_true_noise_free`` (a simulator's truth).
 
 All metrics take a boolean row mask so that the same prepared table serves the whole
 set and the scenario subsets. Second differences and windows never cross a drive, a
@@ -25,6 +26,7 @@ from mapfeat.evaluate.config import DEFAULT_CONFIG, EvalConfig
 __all__ = [
     "REQUIRED_COLUMNS",
     "ONE_SECOND_COLUMNS",
+    "NOISE_FREE_COLUMNS",
     "Prepared",
     "prepare",
     "sequence_ids",
@@ -44,6 +46,8 @@ REQUIRED_COLUMNS = (
     "speed_true",
 )
 ONE_SECOND_COLUMNS = ("steering_pred_1s", "speed_pred_1s", "steering_true_1s", "speed_true_1s")
+#: The human's steering and speed at the target time without sensor noise (optional).
+NOISE_FREE_COLUMNS = ("steering_true_noise_free", "speed_true_noise_free")
 
 
 @dataclass(frozen=True)
@@ -224,20 +228,29 @@ def comfort(prep: Prepared, step_s: float, mask: np.ndarray | None = None) -> di
     -------
     dict
         ``C_lat``, ``C_lon`` (model), ``C_lat_human``, ``C_lon_human`` and
-        ``n_triples``.
+        ``n_triples``; with the table's noise-free human columns
+        (:data:`NOISE_FREE_COLUMNS`, e.g. a simulator's truth) also
+        ``C_lat_human_noise_free``, ``C_lon_human_noise_free``; and every ``C`` also per
+        step² (``…_per_step2``: the mean absolute second difference itself, ``C`` × step²).
     """
     df = prep.df
     out: dict[str, float] = {}
     n = 0
-    for key, pcol, tcol in (
-        ("C_lat", "steering_pred", "steering_true"),
-        ("C_lon", "speed_pred", "speed_true"),
+    free = all(c in df.columns for c in NOISE_FREE_COLUMNS)
+    for key, pcol, tcol, fcol in (
+        ("C_lat", "steering_pred", "steering_true", NOISE_FREE_COLUMNS[0]),
+        ("C_lon", "speed_pred", "speed_true", NOISE_FREE_COLUMNS[1]),
     ):
         vm, centre = second_difference(df[pcol].to_numpy(), prep.seq, step_s)
         vh, _ = second_difference(df[tcol].to_numpy(), prep.seq, step_s)
         keep = np.ones(len(centre), bool) if mask is None else mask[centre]
         out[key] = _mean(vm[keep])
         out[f"{key}_human"] = _mean(vh[keep])
+        if free:
+            vf, _ = second_difference(df[fcol].to_numpy(np.float64), prep.seq, step_s)
+            out[f"{key}_human_noise_free"] = _mean(vf[keep & np.isfinite(vf)])
+        for k in [k for k in out if k.startswith(key) and not k.endswith("_per_step2")]:
+            out[f"{k}_per_step2"] = out[k] * step_s**2
         n = int(keep.sum())
     out["n_triples"] = n
     return out

@@ -20,6 +20,8 @@ import pandas as pd
 
 from mapfeat._outdir import check_output_dir, replace_output_dir
 from mapfeat.errors import InputError
+from mapfeat.evaluate.baselines import BASELINE_LABELS, Baseline
+from mapfeat.evaluate.bootstrap import BlockBootstrap, Interval, block_ids, unit_values
 from mapfeat.evaluate.config import DEFAULT_CONFIG, EvalConfig
 from mapfeat.evaluate.diagnosis import FEATURE_COLUMNS, diagnose, road_attributes
 from mapfeat.evaluate.humanlike import fit_human_clusters, human_likeness
@@ -82,12 +84,16 @@ class EvalResult:
         Per run, the diagnosis table.
     pid
         Per smoothed run, the PID search result.
+    intervals
+        Per stated difference ``(a, b, subset, metric)``, the block-bootstrap interval
+        of ``b − a``.
     """
 
     out: Path
     metrics: pd.DataFrame
     diagnosis: dict[str, pd.DataFrame]
     pid: dict[str, PIDResult]
+    intervals: dict[tuple[str, str, str, str], Interval] = field(default_factory=dict)
 
 
 def _progress(msg: str) -> None:
@@ -193,6 +199,66 @@ def _qualitative(con, preps, runs, sources_idx, config, path) -> bool:
     return True
 
 
+_PRED_COLUMNS = ("steering_pred", "speed_pred", "steering_pred_1s", "speed_pred_1s")
+#: Differences with an interval: between runs (set, metric) ...
+_RUN_DIFFS = (("S", "A_s"), ("S", "A_v"), ("S", "C_lat"), ("S", "C_lon"), ("S", "H"), ("C", "A_s"))
+#: ... and between a run and the map-feature baseline.
+_BASELINE_DIFFS = (("S", "A_s"), ("S", "A_v"), ("C", "A_s"))
+
+
+def _baseline_preps(baselines: list[Baseline], base: Prepared) -> list[Prepared]:
+    """Each baseline on exactly the rows (and sequences) of ``base``."""
+    truth = base.df.drop(columns=[c for c in _PRED_COLUMNS if c in base.df.columns])
+    out = []
+    for b in baselines:
+        p = b.predictions[["drive_id", "ts", *[c for c in _PRED_COLUMNS if c in b.predictions]]]
+        p = p.assign(
+            drive_id=p["drive_id"].astype(str),
+            ts=pd.to_datetime(p["ts"], utc=True).astype("datetime64[us, UTC]"),
+        )
+        df = truth.merge(p, on=["drive_id", "ts"], how="left", validate="one_to_one")
+        if df[["steering_pred", "speed_pred"]].isna().any().any():
+            raise InputError(f"{b.name}: no prediction for some evaluated rows")
+        out.append(Prepared(df=df, seq=base.seq))
+    return out
+
+
+def _comparisons(names: list[str], baseline_names: list[str]) -> list[tuple[str, str, str, str]]:
+    """The differences the report states: ``(a, b, subset, metric)`` for ``b − a``.
+
+    Each run against the one before it (the paper's table adds one thing per row) and
+    against the first run, and each run against the map-feature baseline.
+    """
+    pairs = [(names[i - 1], names[i]) for i in range(1, len(names))]
+    pairs += [(names[0], names[i]) for i in range(2, len(names))]
+    out = [(a, b, sub, m) for a, b in pairs for sub, m in _RUN_DIFFS]
+    if "baseline_gbt_map" in baseline_names:
+        out += [("baseline_gbt_map", n, sub, m) for n in names for sub, m in _BASELINE_DIFFS]
+    return out
+
+
+def _intervals(comparisons, preps_by_name, clusters, masks, base, config):
+    boot = BlockBootstrap(
+        block_ids(base, config.boot_block_s), config.boot_n, config.boot_seed, config.boot_level
+    )
+    cache: dict[tuple[str, str], tuple[np.ndarray, np.ndarray]] = {}
+
+    def values(name: str, metric: str):
+        if (name, metric) not in cache:
+            cache[name, metric] = unit_values(preps_by_name[name], metric, config.step_s, clusters)
+        return cache[name, metric]
+
+    out: dict[tuple[str, str, str, str], Interval] = {}
+    for a, b, sub, metric in comparisons:
+        m = masks.get(sub)
+        if m is None or not m.any():
+            continue
+        va, rows = values(a, metric)
+        vb, _ = values(b, metric)
+        out[a, b, sub, metric] = boot.difference(va, vb, rows, m)
+    return out
+
+
 def _check_out(out: Path) -> None:
     """Refuse to replace anything but an earlier report of ours (or an empty folder)."""
     check_output_dir(out, "evaluate", what="mapfeat report")
@@ -207,6 +273,7 @@ def evaluate_predictions(
     config: EvalConfig = DEFAULT_CONFIG,
     store_label: str = "",
     figures: bool = True,
+    baselines: list[Baseline] | None = None,
 ) -> EvalResult:
     """Compute every metric for ``runs`` and write the report folder ``out``.
 
@@ -228,11 +295,14 @@ def evaluate_predictions(
         How the report names the store.
     figures
         Draw the PNG figures.
+    baselines
+        Reference predictors (:func:`mapfeat.evaluate.baselines.run_baselines`), scored
+        on the same rows and listed under the runs in every table.
 
     Returns
     -------
     EvalResult
-        The metrics, diagnosis tables and PID results.
+        The metrics, diagnosis tables, PID results and difference intervals.
     """
     if not runs:
         raise InputError("evaluate: no run given")
@@ -259,6 +329,16 @@ def evaluate_predictions(
     results: dict[str, dict] = {}
     for r, p in zip(runs, preps, strict=True):
         results[r.name] = _run_metrics(p, clusters, masks, config)
+    baselines = list(baselines or [])
+    if set(names) & {b.name for b in baselines}:
+        raise InputError(f"evaluate: a run is named like a baseline ({', '.join(BASELINE_LABELS)})")
+    bpreps = _baseline_preps(baselines, base)
+    for b, p in zip(baselines, bpreps, strict=True):
+        results[b.name] = _run_metrics(p, clusters, masks, config)
+    _progress("block-bootstrap intervals of the stated differences")
+    by_name = dict(zip(names + [b.name for b in baselines], preps + bpreps, strict=True))
+    comparisons = _comparisons(names, [b.name for b in baselines])
+    intervals = _intervals(comparisons, by_name, clusters, masks, base, config)
 
     pid: dict[str, PIDResult] = {}
     if pid_reference is not None:
@@ -297,7 +377,18 @@ def evaluate_predictions(
             has_frames = _qualitative(con, preps, runs, src, config, tmp / "qualitative.png")
         nums = Numbers()
         text = _markdown(
-            runs, results, pid, diag, focus, nums, config, store_label, figures, has_frames
+            runs,
+            results,
+            pid,
+            diag,
+            focus,
+            nums,
+            config,
+            store_label,
+            figures,
+            has_frames,
+            baselines,
+            intervals,
         )
         (tmp / "report.md").write_text(text, encoding="utf-8")
         metrics = nums.frame()
@@ -309,16 +400,109 @@ def evaluate_predictions(
             p.df.to_parquet(tmp / "predictions" / f"{r.name}.parquet", index=False)
         for name, res in pid.items():
             res.predictions.to_parquet(tmp / "predictions" / f"{name}+PID.parquet", index=False)
+        for b, p in zip(baselines, bpreps, strict=True):
+            p.df.to_parquet(tmp / "predictions" / f"{b.name}.parquet", index=False)
         # the marker lists what is in tmp now: only that is replaced by a later run
         replace_output_dir(tmp, out, "evaluate", what="mapfeat report")
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
-    return EvalResult(out=out, metrics=metrics, diagnosis=diag, pid=pid)
+    return EvalResult(out=out, metrics=metrics, diagnosis=diag, pid=pid, intervals=intervals)
+
+
+def _comfort_section(listed, results, nums: Numbers, config) -> list[str]:
+    """Comfort of every row beside the human's, logged and (when known) noise-free."""
+    f = nums.fmt
+    r0 = listed[0][0]
+    s0 = results[r0]["S"]
+    free = "C_lat_human_noise_free" in s0
+    lines = [
+        "### Comfort beside the human driver",
+        "",
+        "C_lat in deg/s² (steering-wheel angle), C_lon in (km/h)/s²: the mean absolute second "
+        f"difference over {f(config.step_s, '', 'params', 'step_s', 'g')} s steps divided by "
+        "the step². The human rows are the same measure on the same triples: *logged* on the "
+        "recorded CAN values, whose sensor noise dominates a second difference over one step"
+        + (
+            "; *noise-free* on the simulator's true commands (`--truth`)."
+            if free
+            else " (with `--truth SIM` on simulated drives the report adds the noise-free value)."
+        )
+        + " The per-step² columns are the mean absolute second difference itself (C × step²), "
+        "the scale of a raw difference of consecutive predictions.",
+        "",
+    ]
+    keys = ("C_lat", "C_lon", "C_lat_per_step2", "C_lon_per_step2")
+    rows = []
+    for name, _ in listed:
+        s = results[name]["S"]
+        rows.append([f"`{name}`"] + [f(s.get(k), name, "S", k) for k in keys])
+    humans = [("human (logged CAN)", "human")] + (
+        [("human (noise-free truth)", "human_noise_free")] if free else []
+    )
+    for label, sfx in humans:
+        rows.append(
+            [label]
+            + [
+                f(s0.get(k.replace("C_lat", f"C_lat_{sfx}").replace("C_lon", f"C_lon_{sfx}")),
+                  r0, "S", k.replace("C_lat", f"C_lat_{sfx}").replace("C_lon", f"C_lon_{sfx}"))
+                for k in keys
+            ]
+        )  # fmt: skip
+    hdr = ["Run", "C_lat", "C_lon", "C_lat per step²", "C_lon per step²"]
+    return lines + [markdown_table(hdr, rows), ""]
+
+
+def _intervals_section(intervals, nums: Numbers, config) -> list[str]:
+    """The stated differences with their block-bootstrap intervals."""
+    f = nums.fmt
+    pct = f(100 * config.boot_level, "", "params", "boot_level_pct", "g")
+    lines = [
+        f"### Differences with {pct} % intervals",
+        "",
+        f"Difference b − a of each metric on the same steps; the interval is a block "
+        f"bootstrap over the evaluated steps (blocks of "
+        f"{f(config.boot_block_s, '', 'params', 'boot_block_s', 'g')} s of one drive, "
+        f"{f(config.boot_n, '', 'params', 'boot_n', 'd')} resamples). *within noise*: the "
+        "interval contains zero, the data do not tell the two apart.",
+        "",
+    ]
+    rows = []
+    for (a, b, sub, metric), iv in intervals.items():
+        key = f"{b} - {a}"
+        if iv.within_noise:
+            reading = "within noise"
+        else:
+            better = (iv.diff > 0) == (metric == "H")  # A and C: lower is better
+            reading = ("b higher" if iv.diff > 0 else "b lower") + (
+                " (better)" if better else " (worse)"
+            )
+        rows.append(
+            [f"`{b}` − `{a}`", sub, metric, f(iv.diff, key, sub, f"diff_{metric}")]
+            + [
+                f"[{f(iv.lo, key, sub, f'ci_lo_{metric}')}, "
+                f"{f(iv.hi, key, sub, f'ci_hi_{metric}')}]",
+                reading,
+            ]
+        )
+        nums.record(iv.n_blocks, key, sub, f"n_blocks_{metric}")
+    hdr = ["b − a", "Set", "Metric", "Difference", "Interval", "Reading"]
+    return lines + [markdown_table(hdr, rows), ""]
 
 
 def _markdown(
-    runs, results, pid, diag, focus, nums: Numbers, config, store_label, figures, has_frames
+    runs,
+    results,
+    pid,
+    diag,
+    focus,
+    nums: Numbers,
+    config,
+    store_label,
+    figures,
+    has_frames,
+    baselines=(),
+    intervals=None,
 ) -> str:
     f = nums.fmt
     # every computed number goes to the CSV, printed or not
@@ -351,25 +535,31 @@ def _markdown(
         "",
         "Layout of the paper's main table. S: the whole evaluation set; A: traffic light or "
         "pedestrian crossing in the city; B: winding road; C: approaching an intersection. "
-        "A in deg (steering) and km/h (speed), lower is better; C_lat, C_lon per s², lower is "
-        "better; H in percent, higher is better.",
+        "A in deg (steering-wheel angle) and km/h (speed), lower is better; C_lat in deg/s², "
+        "C_lon in (km/h)/s², lower is better; H in percent, higher is better. The rows "
+        "`baseline_*` are reference predictors scored on the same steps (below the table).",
         "",
     ]
     header = ["Run"] + [h for _, h in FLAGS]
     header += ["S A_s", "S A_v", "S C_lat", "S C_lon", "S H"]
     for sub in SCENARIOS:
         header += [f"{sub} A_s", f"{sub} A_v", f"{sub} H"]
+    listed = [(r.name, r.flags) for r in runs] + [(b.name, b.flags) for b in baselines]
     rows = []
-    for r in runs:
-        res = results[r.name]
-        row = [f"`{r.name}`"] + [_flag_text(r.flags, k) for k, _ in FLAGS]
+    for name, flags in listed:
+        res = results[name]
+        row = [f"`{name}`"] + [_flag_text(flags, k) for k, _ in FLAGS]
         s = res["S"]
-        row += [f(s[k], r.name, "S", k) for k in ("A_s", "A_v", "C_lat", "C_lon", "H")]
+        row += [f(s[k], name, "S", k) for k in ("A_s", "A_v", "C_lat", "C_lon", "H")]
         for sub in SCENARIOS:
             d = res.get(sub)
-            row += [f(d[k] if d else None, r.name, sub, k) for k in ("A_s", "A_v", "H")]
+            row += [f(d[k] if d else None, name, sub, k) for k in ("A_s", "A_v", "H")]
         rows.append(row)
     lines += [markdown_table(header, rows), ""]
+    if baselines:
+        lines += ["Baselines (not trained with the paper's objective):", ""]
+        lines += [f"- `{b.name}`: {BASELINE_LABELS.get(b.name, b.name)}" for b in baselines]
+        lines += [""]
 
     lines += ["### Subset sizes", ""]
     r0 = runs[0].name
@@ -379,36 +569,26 @@ def _markdown(
     ]
     lines += [markdown_table(["", *SUBSETS], sz), ""]
 
-    lines += [
-        "### Comfort beside the human driver",
-        "",
-        "The human value is the same measure on the recorded steering and speed of the same steps.",
-        "",
-    ]
-    rows = []
-    for r in runs:
-        s = results[r.name]["S"]
-        rows.append(
-            [f"`{r.name}`"]
-            + [f(s[k], r.name, "S", k) for k in ("C_lat", "C_lat_human", "C_lon", "C_lon_human")]
-        )
-    lines += [markdown_table(["Run", "C_lat", "C_lat human", "C_lon", "C_lon human"], rows), ""]
+    lines += _comfort_section(listed, results, nums, config)
 
     if any("MSE_s_1s" in results[r.name]["S"] for r in runs):
         lines += ["### One second ahead (challenge-style mean squared error)", ""]
         rows = []
-        for r in runs:
-            res = results[r.name]
-            row = [f"`{r.name}`"]
+        for name, _ in listed:
+            res = results[name]
+            row = [f"`{name}`"]
             for sub in SUBSETS:
                 d = res.get(sub, {})
                 row += [
-                    f(d.get("MSE_s_1s"), r.name, sub, "MSE_s_1s"),
-                    f(d.get("MSE_v_1s"), r.name, sub, "MSE_v_1s"),
+                    f(d.get("MSE_s_1s"), name, sub, "MSE_s_1s"),
+                    f(d.get("MSE_v_1s"), name, sub, "MSE_v_1s"),
                 ]
             rows.append(row)
         hdr = ["Run"] + [f"{s} {m}" for s in SUBSETS for m in ("MSE_s", "MSE_v")]
         lines += [markdown_table(hdr, rows), ""]
+
+    if intervals:
+        lines += _intervals_section(intervals, nums, config)
 
     if pid:
         lines += [
@@ -567,6 +747,7 @@ def evaluate(
     compare: tuple[str | os.PathLike[str], ...] = (),
     pid_reference: str | os.PathLike[str] | None = None,
     config: EvalConfig = DEFAULT_CONFIG,
+    truth: str | os.PathLike[str] | None = None,
 ) -> EvalResult:
     """Evaluate a run (and optionally others beside it) on its test split.
 
@@ -585,12 +766,18 @@ def evaluate(
         not among them).
     config
         Evaluation parameters.
+    truth
+        The ``mapfeat simulate`` output the store's drives come from: the report then
+        gives the human's comfort on the noise-free commands too.
 
     Returns
     -------
     EvalResult
-        The computed metrics.
+        The computed metrics (with the baselines of
+        :func:`mapfeat.evaluate.baselines.run_baselines`, fitted on the first run's
+        training split).
     """
+    from mapfeat.evaluate.baselines import run_baselines
     from mapfeat.store import Store, open_store
 
     if not Store(store).exists():
@@ -610,10 +797,23 @@ def evaluate(
     for d in dirs:
         _progress(f"predicting test split of {d.name}")
         runs.append(load_run_predictions(store, d))
+    if truth is not None:
+        from mapfeat.evaluate.truth import attach_noise_free
+
+        runs = [
+            RunPredictions(r.name, attach_noise_free(r.predictions, truth), r.flags) for r in runs
+        ]
     con = open_store(store)
     try:
+        baselines = run_baselines(con, dirs[0], runs[0].predictions)
         return evaluate_predictions(
-            runs, con, out, pid_reference=ref_name, config=config, store_label=str(store)
+            runs,
+            con,
+            out,
+            pid_reference=ref_name,
+            config=config,
+            store_label=str(store),
+            baselines=baselines,
         )
     finally:
         con.close()
@@ -626,6 +826,7 @@ def compare_runs(
     *,
     pid_reference: str | os.PathLike[str] | None = None,
     config: EvalConfig = DEFAULT_CONFIG,
+    truth: str | os.PathLike[str] | None = None,
 ) -> EvalResult:
     """The comparison report (paper Table 1 layout) over several runs.
 
@@ -641,6 +842,8 @@ def compare_runs(
         Run whose comfort the PID baselines match.
     config
         Evaluation parameters.
+    truth
+        The simulator output of the drives (see :func:`evaluate`).
 
     Returns
     -------
@@ -650,5 +853,11 @@ def compare_runs(
     if not runs:
         raise InputError("compare_runs: no run given")
     return evaluate(
-        store, runs[0], out, compare=tuple(runs[1:]), pid_reference=pid_reference, config=config
+        store,
+        runs[0],
+        out,
+        compare=tuple(runs[1:]),
+        pid_reference=pid_reference,
+        config=config,
+        truth=truth,
     )
