@@ -242,3 +242,34 @@ def test_gpx_export_reads_back_as_the_fixes(tmp_path, store):
     np.testing.assert_allclose(df["lat"], gps["lat"], atol=1e-8)
     assert counts["naive_ts"] == 0
     assert path.read_text().count("<rtept") == 4
+
+
+def test_geojson_route_follows_the_graph(tmp_path, store):
+    import shapely
+
+    from mapfeat.graph import RoadGraph
+
+    a, b, c = (8.0, 47.0), (8.0, 47.00015), (8.0005, 47.0003)  # edge 6 bends
+    edges = pd.DataFrame(
+        [
+            {"edge_id": 5, "u": 0, "v": 1, "geometry": shapely.LineString([a, b]), "oneway": True},
+            {
+                "edge_id": 6,
+                "u": 1,
+                "v": 2,
+                "geometry": shapely.LineString([b, (8.0, 47.0003), c]),
+                "oneway": True,
+            },
+        ]
+    ).assign(highway="residential")
+    RoadGraph.from_tables(edges).save(tmp_path / "g")
+    out = tmp_path / "d.geojson"
+    argv = ["export", "--store", str(store.root), "--format", "geojson", "--out", str(out)]
+    assert main([*argv, "--graph", str(tmp_path / "g")]) == 0
+    (line,) = [
+        f for f in json.loads(out.read_text())["features"] if f["geometry"]["type"] == "LineString"
+    ]
+    assert line["properties"]["geometry_from"] == "graph"
+    np.testing.assert_allclose(
+        line["geometry"]["coordinates"], [a, b, (8.0, 47.0003), c], atol=1e-9
+    )
