@@ -491,3 +491,14 @@ def test_open_store_verify_leaves_out_a_rotten_partition(capsys, tmp_path):
     assert "gps/drive_id=a (content hash mismatch" in capsys.readouterr().err
     stages = con.execute("SELECT stage, drive_id FROM errors").fetchall()
     assert stages == [("quarantine_gps", "a")]
+
+
+def test_sweep_adds_the_hash_to_an_older_sidecar(tmp_path):
+    store = Store(tmp_path)
+    path = store.write("gps", "d", gps_frame(20), {"fingerprint": "f"})
+    side = path.parent / "_manifest.json"
+    full = side.read_text()
+    older = {k: v for k, v in json.loads(full).items() if k != "content"}
+    side.write_text(json.dumps(older, sort_keys=True, indent=1) + "\n")  # as written before
+    store.sweep_temp("gps", "d")
+    assert side.read_text() == full

@@ -288,7 +288,7 @@ class Store:
         if not raw:
             return
         side = self.sidecar(table, drive_id)
-        if side is not None and _without_content(side) == json.loads(raw):
+        if side is not None and CONTENT_KEY in side and _without_content(side) == json.loads(raw):
             return  # describes this write (whether the bytes still match is verify's job)
         try:
             data = self._read_bytes(table, drive_id)
