@@ -164,6 +164,8 @@ def test_comma2k19_real_example_segment(shared_data, tmp_path):
     from mapfeat.io.comma2k19 import import_comma2k19
 
     seg = shared_data / "comma2k19-example"
+    if not seg.is_dir():
+        pytest.skip(f"{seg} not found")
     res = import_comma2k19(seg, tmp_path / "src", drive_id="ex")
     assert res["rows"] == {"gps": 579, "can": 4974, "frames": 600}
     assert res["spread_s"] < 0.1  # about 0.06 s on this segment
@@ -380,3 +382,24 @@ def test_csv_drive_column_splits_drives(tmp_path):
     res = import_csv(f, tmp_path / "src", columns="drive=trip,ts=ts,lat=lat,lon=lon")
     assert res["drives"] == {"a_1": {"gps": 2}, "b": {"gps": 1}}
     assert "drive 'a|1' -> drive id 'a_1'" in res["notes"]
+
+
+def test_comma2k19_bad_values_are_dropped_or_refused(tmp_path):
+    from mapfeat.io.comma2k19 import Comma2k19Config, import_comma2k19
+
+    seg = make_segment(tmp_path, video=False)
+    g = seg / "processed_log" / "GNSS" / "live_gnss_ublox"
+    v = np.load(g / "value")
+    v[3, 3] = np.nan  # a fix without utc_timestamp
+    v[4, 0] = np.inf
+    _npy(g / "value", v)
+    res = import_comma2k19(seg, tmp_path / "src", drive_id="d", config=Comma2k19Config(video=False))
+    assert res["rows"]["gps"] == 20
+    gps, counts = read_gps(tmp_path / "src" / "drives" / "d" / "gps.parquet")
+    assert len(gps) == 18 and counts["bad_ts"] == 1 and counts["nonfinite_coords"] == 1
+    _npy(g / "t", np.array(["a", "b"]))
+    with pytest.raises(DriveLogError, match=r"live_gnss_ublox/t: not numbers"):
+        import_comma2k19(seg, tmp_path / "src2")
+    (g / "t").write_bytes(b"garbage, not an npy file")
+    with pytest.raises(DriveLogError, match=r"live_gnss_ublox/t: not a numpy array"):
+        import_comma2k19(seg, tmp_path / "src2")

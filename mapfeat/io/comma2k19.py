@@ -85,7 +85,10 @@ def _load(path: Path, ncols: int | None) -> np.ndarray:
         arr = np.load(path, allow_pickle=False)
     except (ValueError, OSError, EOFError) as exc:
         raise DriveLogError(f"{path}: not a numpy array: {' '.join(str(exc).split())}") from None
-    arr = np.asarray(arr, dtype="float64")
+    try:
+        arr = np.asarray(arr, dtype="float64")
+    except (TypeError, ValueError):
+        raise DriveLogError(f"{path}: not numbers (dtype {arr.dtype})") from None
     if ncols is not None:
         if arr.ndim == 1 and ncols == 1:
             arr = arr[:, None]
@@ -180,10 +183,16 @@ def frame_steps(frame_times: np.ndarray, fps: float) -> np.ndarray:
 
 
 def _utc(seconds: np.ndarray) -> pd.Series:
-    us = np.round(np.asarray(seconds, dtype="float64") * 1e6)
-    return pd.Series(pd.to_datetime(us.astype("int64"), unit="us", utc=True)).astype(
-        "datetime64[us, UTC]"
-    )
+    """Epoch seconds -> UTC microseconds; NaN and times outside 1970..2100 become NaT (the
+    readers then drop and count them)."""
+    from mapfeat.io._clean import EPOCH_MAX_S
+
+    sec = np.asarray(seconds, dtype="float64")
+    ok = np.isfinite(sec) & (sec >= 0) & (sec <= EPOCH_MAX_S)
+    us = np.where(ok, np.round(np.where(ok, sec, 0.0) * 1e6), 0).astype("int64")
+    arr = us.astype("datetime64[us]")
+    arr[~ok] = np.datetime64("NaT")
+    return pd.Series(arr).dt.tz_localize("UTC")
 
 
 def _gps(seg: dict) -> pd.DataFrame:
