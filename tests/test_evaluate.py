@@ -629,3 +629,120 @@ def test_pid_leaves_an_already_smooth_prediction_alone():
     res = fit_pid(prep, 10 * c["C_lat"], 1.0)
     assert res.steering is None and res.speed is None
     np.testing.assert_array_equal(res.predictions["steering_pred"], df["steering_pred"])
+
+
+# ----------------------------------------------------------------------------- intervals
+
+
+def test_blocks_cut_each_drive_into_ten_second_pieces():
+    from mapfeat.evaluate.bootstrap import block_ids
+
+    df = pd.concat([_table("b", 250, 0, 0, 0, 0), _table("a", 120, 0, 0, 0, 0, start=3.0)])
+    prep = prepare(df)  # sorted: drive "a" (12 s) first, then "b" (25 s)
+    blk = block_ids(prep, 10.0)
+    want = np.r_[np.repeat([0, 1], [100, 20]), np.repeat([2, 3, 4], [100, 100, 50])]
+    np.testing.assert_array_equal(blk, want)
+    with pytest.raises(Exception, match="boot_block_s"):
+        EvalConfig(boot_block_s=5.0)
+
+
+def test_block_bootstrap_covers_correlated_noise_and_sees_a_real_shift():
+    from mapfeat.evaluate.bootstrap import BlockBootstrap
+
+    n = 3000  # 300 s at 0.1 s: 30 blocks of 10 s
+    rows = np.arange(n)
+    blocks = rows // 100
+    rng = np.random.default_rng(3)
+    a = rng.normal(0, 1, n)
+    # a constant shift: the interval is that shift, not noise
+    iv = BlockBootstrap(blocks, 500, 0, 0.95).difference(a, a + 2.0, rows)
+    assert (iv.diff, iv.lo, iv.hi) == pytest.approx((2.0, 2.0, 2.0))
+    assert not iv.within_noise and iv.n_blocks == 30 and iv.n_units == n
+    # zero-mean differences correlated over about 2 s (AR(1), phi = 0.95): 10 s blocks
+    # keep the nominal coverage, resampling single steps does not
+    cover_block = cover_step = 0
+    reps = 40
+    for r in range(reps):
+        e = np.empty(n)
+        e[0] = rng.normal()
+        z = rng.normal(0, np.sqrt(1 - 0.95**2), n)
+        for i in range(1, n):
+            e[i] = 0.95 * e[i - 1] + z[i]
+        cover_block += BlockBootstrap(blocks, 500, r, 0.95).difference(a, a + e, rows).within_noise
+        cover_step += BlockBootstrap(rows, 500, r, 0.95).difference(a, a + e, rows).within_noise
+    assert cover_block >= 0.85 * reps
+    assert cover_step <= 0.7 * reps
+
+
+def test_report_reads_differences_as_noise_or_not(tmp_path):
+    rng = np.random.default_rng(11)
+    n, parts = 600, []
+    for d in range(3):
+        t = np.arange(n) * 0.1
+        parts.append(_table(f"{d}", n, 40 * np.sin(t / 3 + d), 50 + 10 * np.sin(t / 7), 0.0, 0.0))
+    truth = pd.concat(parts, ignore_index=True)
+    runs = []
+    for name, bias in (("first", 0.0), ("same", 0.0), ("worse", 3.0)):
+        p = truth.copy()
+        p["steering_pred"] = p["steering_true"] + bias + rng.normal(0, 4, len(p))
+        p["speed_pred"] = p["speed_true"] + rng.normal(0, 2, len(p))
+        runs.append(RunPredictions(name, p))
+    res = evaluate_predictions(runs, None, tmp_path / "r", figures=False)
+    iv = res.intervals
+    assert iv[("first", "same", "S", "A_s")].within_noise
+    worse = iv[("same", "worse", "S", "A_s")]
+    assert not worse.within_noise and worse.lo > 0.5
+    text = (tmp_path / "r" / "report.md").read_text()
+    assert "| `same` − `first` | S | A_s |" in text
+    row = next(
+        line for line in text.splitlines() if line.startswith("| `worse` − `same` | S | A_s")
+    )
+    assert row.endswith("| b higher (worse) |")
+    assert "### Differences with 95 % intervals" in text
+    csv_tokens = set(re.findall(NUMBER_PATTERN, (tmp_path / "r" / "metrics.csv").read_text()))
+    md_tokens = set(re.findall(NUMBER_PATTERN, text))
+    assert {t.lstrip("-") for t in md_tokens} <= {t.lstrip("-") for t in csv_tokens}
+
+
+# ----------------------------------------------------------------------------- comfort reference
+
+
+def test_human_comfort_on_the_simulator_truth(tmp_path):
+    from mapfeat.evaluate.truth import attach_noise_free
+
+    n, a = 200, 4.0
+    t = np.arange(n + 5) * 0.1
+    clean_s = a * t**2  # second difference 2 a dt^2: C = 2a
+    clean_v = 30 + 0.5 * a * t**2
+    sim = tmp_path / "sim"
+    (sim / "truth" / "d0").mkdir(parents=True)
+    ts_all = _ts(n + 5)
+    pd.DataFrame({"ts": ts_all, "steering_deg": clean_s, "speed_kmh": clean_v}).to_parquet(
+        sim / "truth" / "d0" / "controls.parquet"
+    )
+    rng = np.random.default_rng(0)
+    # the logged human = truth 0.5 s later + CAN noise (0.2 deg, 0.1 km/h)
+    logged_s = clean_s[5:] + rng.normal(0, 0.2, n)
+    logged_v = clean_v[5:] + rng.normal(0, 0.1, n)
+    pred = _table("d0", n, logged_s, logged_v, clean_s[5:], clean_v[5:])
+    pred["ts_target"] = ts_all.iloc[5:].to_numpy()
+    with_truth = attach_noise_free(pred, sim)
+    c = comfort(prepare(with_truth), 0.1)
+    assert c["C_lat_human_noise_free"] == pytest.approx(2 * a)
+    assert c["C_lon_human_noise_free"] == pytest.approx(a)
+    # noise alone: E|n1 - 2 n2 + n3| / dt^2 = sqrt(6) sigma sqrt(2/pi) / 0.01
+    assert c["C_lat_human"] == pytest.approx(0.2 * np.sqrt(6 * 2 / np.pi) / 0.01, rel=0.15)
+    assert c["C_lat_human_per_step2"] == pytest.approx(c["C_lat_human"] * 0.01)
+    assert c["C_lat_per_step2"] == pytest.approx(2 * a * 0.01)
+    res = evaluate_predictions(
+        [RunPredictions("m", with_truth)], None, tmp_path / "r", figures=False
+    )
+    text = (tmp_path / "r" / "report.md").read_text()
+    assert "| human (noise-free truth) | 8.00 | 4.00 | 0.08 | 0.04 |" in text
+    m = res.metrics.set_index(["run", "subset", "metric"])["value"]
+    assert float(m[("m", "S", "C_lat_human_noise_free")]) == pytest.approx(8.0)
+    (sim / "truth" / "d0" / "controls.parquet").unlink()
+    with pytest.raises(InputError, match=r"d0[/\\]controls.parquet: not found"):
+        attach_noise_free(pred, sim)
+    with pytest.raises(InputError, match="no truth/ folder"):
+        attach_noise_free(pred, tmp_path / "r")
