@@ -44,6 +44,13 @@ FORBIDDEN = (
     # `##1` or a URL part
     ("an issue reference", re.compile(r"(?<![\w&#/\"':])(?<!: )#\d{1,5}\b")),
 )
+# A CSS value such as `border:1px solid #000` is a colour: the text before the `#`, on a
+# line with CSS punctuation, ends inside a `property: value` declaration.
+_CSS_VALUE = re.compile(r"[a-z-]+\s*:[^;{}]*$")
+
+
+def _is_css_colour(line: str, start: int) -> bool:
+    return ("{" in line or ";" in line) and _CSS_VALUE.search(line[:start]) is not None
 
 
 def _scanned_files() -> list[Path]:
@@ -71,6 +78,8 @@ def _forbidden_hits(text: str, name: str) -> list[str]:
     for lineno, line in enumerate(text.splitlines(), 1):
         for what, pattern in FORBIDDEN:
             for m in pattern.finditer(line):
+                if m.group(0).startswith("#") and _is_css_colour(line, m.start()):
+                    continue
                 hits.append(f"{name}:{lineno}: {what}: {m.group(0)!r} in {line.strip()[:120]!r}")
     return hits
 
@@ -105,7 +114,7 @@ def test_the_scan_catches_each_kind_of_reference():
     ]
     good = (
         'colour "#1f77b4", "#333", &#123;, ## 2. Heading, # 3 s of drive\n'
-        "h1{color:#222} .meta{color: #555}\n"
+        "h1{color:#222} .meta{color: #555} .dot{box-shadow:0 0 3px #000;border:2px solid #111}\n"
         "tissue 3, the spec of a format, the issues of real data\n"
         "[anchor](#stores-at-a-uri)\n"
     )
