@@ -96,22 +96,11 @@ def test_the_scan_catches_each_kind_of_reference():
         "(#12)\n"
         "see #7.\n"
         "as the shared data README says\n"
+        "done; fixed in #12 {for good}\n"
     )
     hits = _forbidden_hits(bad, "x.md")
-    assert [h.split(":")[1] for h in hits] == [
-        "1",
-        "1",
-        "2",
-        "3",
-        "4",
-        "4",
-        "5",
-        "6",
-        "7",
-        "8",
-        "9",
-        "10",
-    ]
+    lines = [int(h.split(":")[1]) for h in hits]
+    assert lines == [1, 1, 2, 3, 4, 4, 5, 6, 7, 8, 9, 10, 11]
     good = (
         'colour "#1f77b4", "#333", &#123;, ## 2. Heading, # 3 s of drive\n'
         "h1{color:#222} .meta{color: #555} .dot{box-shadow:0 0 3px #000;border:2px solid #111}\n"
