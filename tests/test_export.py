@@ -232,8 +232,7 @@ def test_geojson_route_and_fixes(tmp_path, store):
 
 
 def test_gpx_export_reads_back_as_the_fixes(tmp_path, store):
-    d = tmp_path / "out"
-    d.mkdir()  # a folder: one file per drive
+    d = tmp_path / "out"  # a new path without a suffix: a folder, one file per drive
     assert main(["export", "--store", str(store.root), "--format", "gpx", "--out", str(d)]) == 0
     path = d / f"{DRIVE}.gpx"
     df, counts = read_gps(path)  # the track: the fixes (the matched route is an <rte>)

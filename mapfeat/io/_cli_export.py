@@ -15,7 +15,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--out",
         required=True,
-        help="output file (all drives in one file), or an existing folder (one file per drive)",
+        help="output file with a suffix (.csv, .geojson, .gpx: all drives in one file), or a "
+        "folder (existing, or a new path without a suffix: one file per drive)",
     )
     parser.add_argument(
         "--drive",

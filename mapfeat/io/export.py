@@ -215,8 +215,8 @@ def export_drives(
     fmt
         ``"drive360"``, ``"geojson"`` or ``"gpx"``.
     out
-        A file (all the drives in one file), or an existing folder (one file per drive,
-        ``<drive_id>.csv|.geojson|.gpx``).
+        A file with a suffix (all the drives in one file), or a folder: one that exists,
+        or a new path without a suffix (one file per drive, ``<drive_id>.csv|.geojson|.gpx``).
     drive_ids
         The drives (default: every drive with GPS fixes in the store).
     graph
@@ -237,7 +237,11 @@ def export_drives(
     if missing:
         raise InputError(f"{store.root}: no drive {missing[0]!r} in the store")
     target = Path(out)
-    if target.is_dir():
+    as_dir = target.is_dir() or (
+        not target.exists() and (str(out).endswith(("/", os.sep)) or not target.suffix)
+    )
+    if as_dir:
+        target.mkdir(parents=True, exist_ok=True)
         paths = []
         for d in ids:
             path = target / f"{d}{FORMATS[fmt]}"
