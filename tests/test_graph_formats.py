@@ -316,13 +316,15 @@ def osmnx_gdfs():
     return nodes, edges
 
 
-def test_osmnx_geojson_with_list_columns(tmp_path, capsys):
+@pytest.mark.parametrize("epsg", [4326, 32633])
+def test_osmnx_geojson_with_list_columns(tmp_path, capsys, epsg):
     nodes, edges = osmnx_gdfs()
+    nodes, edges = nodes.to_crs(epsg), edges.to_crs(epsg)  # GDAL writes a "crs" member
     ep, np_ = tmp_path / "edges.geojson", tmp_path / "nodes.geojson"
     edges.to_file(ep, driver="GeoJSON")
     nodes.to_file(np_, driver="GeoJSON")
     assert '"highway": [ "residential", "tertiary" ]' in ep.read_text()  # GDAL's JSON arrays
-    check_network(import_edges(ep, nodes=np_), tol_deg=1e-7)
+    check_network(import_edges(ep, nodes=np_), tol_deg=1e-7 if epsg == 4326 else 1e-8)
     out = tmp_path / "g"
     assert (
         main(["graph", "--edges", str(ep), "--nodes", str(np_), "--out", str(out), "--quiet"]) == 0
