@@ -1,0 +1,171 @@
+"""Benchmark of ``mapfeat view``: a one-hour drive's page, its size and its load time.
+
+    .venv/bin/python benchmarks/bench_view.py [--minutes 60] [--gps-hz 1] [--repeat 5]
+                                              [--work DIR] [--no-write]
+
+Simulates one drive of ``--minutes`` (town, GPS, CAN at 10 Hz, camera frames at 10 Hz),
+runs graph → ingest → match → extract through the CLI, writes the viewer, then opens the
+drive page in headless Chromium (``/usr/bin/chromium`` through playwright) ``--repeat``
+times, each in a fresh browser, and reports the time from navigation to the page's
+``data-ready`` mark (every figure drawn, the cursor set), the split of that time, the
+time one cursor move takes, and the page size. ``--work DIR`` keeps the simulated store
+there and reuses it on the next run. Writes ``benchmarks/results/view.md`` and
+``view.json`` unless ``--no-write``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+CHROMIUM = "/usr/bin/chromium"
+ARGS = [
+    "--headless",
+    "--no-sandbox",
+    "--disable-gpu",
+    "--disable-quic",
+    "--no-first-run",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+]
+
+
+def _cli(*argv: str) -> None:
+    exe = Path(sys.executable).with_name("mapfeat")
+    subprocess.run([str(exe), *argv], check=True, stderr=subprocess.DEVNULL)
+
+
+def build_store(work: Path, minutes: float, gps_hz: float) -> tuple[Path, Path, float]:
+    """Simulate one drive and run it through the pipeline (reused when present)."""
+    store, graph = work / "store", work / "graph"
+    stamp = work / "pipeline.json"
+    want = {"minutes": minutes, "gps_hz": gps_hz}
+    if stamp.is_file() and json.loads(stamp.read_text()).get("params") == want:
+        return store, graph, json.loads(stamp.read_text())["seconds"]
+    t = time.perf_counter()
+    sim = work / "sim"
+    _cli("simulate", "--out", str(sim), "--minutes", str(minutes), "--seed", "5",
+         "--gps-hz", str(gps_hz), "--drives", "1", "--no-truth-features", "--quiet")  # fmt: skip
+    _cli("graph", "--osm", str(sim / "town.osm"), "--out", str(graph))
+    _cli("ingest", "--src", str(sim), "--store", str(store))
+    _cli("match", "--graph", str(graph), "--store", str(store))
+    _cli("extract", "--graph", str(graph), "--store", str(store))
+    secs = time.perf_counter() - t
+    stamp.write_text(json.dumps({"params": want, "seconds": secs}))
+    return store, graph, secs
+
+
+def load_times(page: Path, repeat: int) -> list[dict]:
+    """Open ``page`` ``repeat`` times, each in a fresh browser; timings in ms."""
+    from playwright.sync_api import sync_playwright
+
+    out = []
+    with sync_playwright() as p:
+        for _ in range(repeat):
+            browser = p.chromium.launch(executable_path=CHROMIUM, args=ARGS)
+            tab = browser.new_page(viewport={"width": 1400, "height": 1000})
+            errors: list[str] = []
+            tab.on("console", lambda m, e=errors: e.append(m.text) if m.type == "error" else None)
+            tab.on("pageerror", lambda exc, e=errors: e.append(str(exc)))
+            t = time.perf_counter()
+            tab.goto(page.as_uri())
+            tab.wait_for_selector("body[data-ready='1']", timeout=60_000)
+            wall = (time.perf_counter() - t) * 1000.0
+            timing = tab.evaluate("window.mapfeatView.timing")
+            move = tab.evaluate(
+                """() => { const v = window.mapfeatView, P = v.page, n = 20;
+                       const t0 = performance.now();
+                       for (let i = 1; i <= n; i++) v.setCursor(P.t_min + (P.t_max - P.t_min) * i / (n + 1));
+                       return (performance.now() - t0) / n; }"""
+            )
+            browser.close()
+            out.append({"wall_ms": wall, **timing, "cursor_move_ms": move, "errors": errors})
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--minutes", type=float, default=60.0)
+    ap.add_argument("--gps-hz", type=float, default=1.0)
+    ap.add_argument("--repeat", type=int, default=5)
+    ap.add_argument("--work", type=Path, default=None, help="keep (and reuse) the store here")
+    ap.add_argument("--no-write", action="store_true", help="do not write benchmarks/results")
+    a = ap.parse_args(argv)
+    if not Path(CHROMIUM).exists():
+        print(f"bench_view: {CHROMIUM} not found (apt-get install chromium)", file=sys.stderr)
+        return 2
+    from mapfeat.view import write_view
+
+    tmp = None
+    if a.work is None:
+        tmp = tempfile.TemporaryDirectory(prefix="bench_view_")
+        a.work = Path(tmp.name)
+    a.work.mkdir(parents=True, exist_ok=True)
+    store, graph, pipe_s = build_store(a.work, a.minutes, a.gps_hz)
+    t = time.perf_counter()
+    res = write_view(store, graph, a.work / "view", progress=False)
+    write_s = time.perf_counter() - t
+    ((drive, page),) = res.pages.items()
+    size = os.path.getsize(page)
+    runs = load_times(page, a.repeat)
+    walls = [r["wall_ms"] for r in runs]
+    med = {
+        k: statistics.median(r[k] for r in runs)
+        for k in ("script", "decoded", "map", "time", "ready", "cursor_move_ms")
+    }
+    from mapfeat.store import Store
+
+    st = Store(store)
+    counts = {t: len(st.read(t, drive, columns=["ts"] if t != "route" else ["seq"]))
+              for t in ("gps", "can", "features", "frames", "route")}  # fmt: skip
+    result = {
+        "minutes": a.minutes,
+        "gps_hz": a.gps_hz,
+        "rows": counts,
+        "frames_shown": len(load_frames_meta(page)),
+        "page_bytes": size,
+        "plotly_js_bytes": res.plotly_js.stat().st_size,
+        "write_view_s": round(write_s, 2),
+        "pipeline_s": None if pipe_s is None else round(pipe_s, 1),
+        "load_wall_ms": [round(w) for w in walls],
+        "load_median_ms": round(statistics.median(walls)),
+        "median_split_ms": {k: round(v, 1) for k, v in med.items()},
+        "console_errors": sorted({e for r in runs for e in r["errors"]}),
+        "machine": f"{os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.1f}",
+    }
+    print(json.dumps(result, indent=2))
+    print(
+        f"bench_view: {a.minutes:g} min drive: page {size / 1e6:.2f} MB "
+        f"(+ {result['plotly_js_bytes'] / 1e6:.1f} MB plotly.js shared); load "
+        f"median {result['load_median_ms']} ms over {a.repeat} fresh browsers "
+        f"({min(walls):.0f}-{max(walls):.0f} ms); cursor move {med['cursor_move_ms']:.1f} ms"
+    )
+    if not a.no_write:
+        (ROOT / "benchmarks" / "results" / "view.json").write_text(
+            json.dumps(result, indent=2) + "\n"
+        )
+    if tmp is not None:
+        tmp.cleanup()
+    return 0
+
+
+def load_frames_meta(page: Path) -> list:
+    text = page.read_text(encoding="utf-8")
+    start = text.index('id="mapfeat-data">') + len('id="mapfeat-data">')
+    end = text.index("</script>", start)
+    return json.loads(text[start:end].replace("<\\/", "</"))["frame_t"]
+
+
+if __name__ == "__main__":
+    sys.exit(main())
