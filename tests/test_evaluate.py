@@ -738,7 +738,7 @@ def test_human_comfort_on_the_simulator_truth(tmp_path):
         [RunPredictions("m", with_truth)], None, tmp_path / "r", figures=False
     )
     text = (tmp_path / "r" / "report.md").read_text()
-    assert "| human (noise-free truth) | 8.00 | 4.00 | 0.08 | 0.04 |" in text
+    assert "| human (noise-free truth) | 8.00 | 4.00 | 0.0800 | 0.0400 |" in text
     m = res.metrics.set_index(["run", "subset", "metric"])["value"]
     assert float(m[("m", "S", "C_lat_human_noise_free")]) == pytest.approx(8.0)
     (sim / "truth" / "d0" / "controls.parquet").unlink()

@@ -410,6 +410,11 @@ def evaluate_predictions(
     return EvalResult(out=out, metrics=metrics, diagnosis=diag, pid=pid, intervals=intervals)
 
 
+def _spec(metric: str) -> str:
+    """Per-step² values are 100x smaller at 10 Hz: two more decimals."""
+    return ".4f" if metric.endswith("_per_step2") else ".2f"
+
+
 def _comfort_section(listed, results, nums: Numbers, config) -> list[str]:
     """Comfort of every row beside the human's, logged and (when known) noise-free."""
     f = nums.fmt
@@ -436,7 +441,7 @@ def _comfort_section(listed, results, nums: Numbers, config) -> list[str]:
     rows = []
     for name, _ in listed:
         s = results[name]["S"]
-        rows.append([f"`{name}`"] + [f(s.get(k), name, "S", k) for k in keys])
+        rows.append([f"`{name}`"] + [f(s.get(k), name, "S", k, _spec(k)) for k in keys])
     humans = [("human (logged CAN)", "human")] + (
         [("human (noise-free truth)", "human_noise_free")] if free else []
     )
@@ -445,7 +450,8 @@ def _comfort_section(listed, results, nums: Numbers, config) -> list[str]:
             [label]
             + [
                 f(s0.get(k.replace("C_lat", f"C_lat_{sfx}").replace("C_lon", f"C_lon_{sfx}")),
-                  r0, "S", k.replace("C_lat", f"C_lat_{sfx}").replace("C_lon", f"C_lon_{sfx}"))
+                  r0, "S", k.replace("C_lat", f"C_lat_{sfx}").replace("C_lon", f"C_lon_{sfx}"),
+                  _spec(k))
                 for k in keys
             ]
         )  # fmt: skip
