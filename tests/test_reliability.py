@@ -164,7 +164,7 @@ def test_gps_timestamps_without_timezone_are_utc(capsys, tmp_path, sim):
 
 
 def test_gps_mixed_units_epoch_milliseconds_rejected(capsys, tmp_path, sim):
-    """Epoch milliseconds are not guessed: a file in ms is refused, ms rows among s dropped."""
+    """Epoch units by magnitude: ms rows among s are dropped; a file in ms is read as ms."""
     gps = sim["gps"].copy()
     mixed = gps.copy()
     mixed.loc[:9, "ts"] = mixed.loc[:9, "ts"] * 1000.0
@@ -175,14 +175,15 @@ def test_gps_mixed_units_epoch_milliseconds_rejected(capsys, tmp_path, sim):
     assert st.manifest("gps", BAD)["counts"]["bad_ts"] == 10
     assert len(st.read("gps", BAD)) == len(gps) - 10
 
-    gps["ts"] = gps["ts"] * 1000.0
-    src, store, rc, lines, _ = ingest_one_bad(capsys, tmp_path, sim, {"gps.csv": csv_bytes(gps)})
-    f = src / "drives" / BAD / "gps.csv"
-    reason = (
-        f"TraceFileError: {f}: no usable GPS fix "
-        "(row 1: unparseable timestamp (use ISO-8601 or epoch seconds))"
+    in_ms = gps.assign(ts=gps["ts"] * 1000.0)
+    src, store, rc, lines, out = ingest_one_bad(
+        capsys, tmp_path, sim, {"gps.csv": csv_bytes(in_ms)}
     )
-    assert_ingest_rejected(store, rc, lines, reason)
+    assert rc == 0 and lines == []
+    assert "gps.csv: epoch times read as milliseconds (detected by magnitude)" in out
+    got = Store(store).read("gps", BAD)
+    want = pd.to_datetime(gps["ts"], unit="s", utc=True).dt.round("us")
+    assert (got["ts"].to_numpy() == want.sort_values().to_numpy()).all()
 
 
 def test_gps_mixed_units_degrees_e7_rejected(capsys, tmp_path, sim):
