@@ -28,6 +28,8 @@ __all__ = [
     "OutputDirError",
     "CheckpointError",
     "SimulationError",
+    "OffMapError",
+    "TraceSpeedError",
 ]
 
 
@@ -101,3 +103,11 @@ class CheckpointError(InputError):
 
 class SimulationError(MapfeatError):
     """The simulator could not produce a usable drive (e.g. after every re-draw)."""
+
+
+class OffMapError(MatchError):
+    """A trace has no fix near the road graph (outside its extent, or no road in reach)."""
+
+
+class TraceSpeedError(MatchError, InputError):
+    """A trace moves faster than any car: wrong time unit, or not a drive."""

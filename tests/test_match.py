@@ -11,7 +11,7 @@ import pandas as pd
 import pytest
 import shapely
 
-from mapfeat.errors import ConfigError, EmptyGraphError, InputError
+from mapfeat.errors import ConfigError, EmptyGraphError, InputError, OffMapError
 from mapfeat.graph import RoadGraph
 from mapfeat.match import MatchConfig, Matcher, match_trace
 from mapfeat.match.hmm import posterior_matrix, posteriors, viterbi
@@ -394,8 +394,8 @@ def test_bad_input_never_crashes(straight):
     # far off the map: every fix unmatched, empty route
     lon, lat = lonlat(np.full(5, 9000.0), np.full(5, 9000.0))
     off = pd.DataFrame({"ts": base["ts"].iloc[:5], "lat": lat, "lon": lon})
-    r = match_trace(straight, off)
-    assert r.matched["edge_id"].isna().all() and len(r.route) == 0
+    with pytest.raises(OffMapError, match="outside the road graph"):
+        match_trace(straight, off)
     # empty trace
     r = match_trace(straight, base.iloc[:0])
     assert len(r.matched) == 0 and len(r.route) == 0
@@ -418,8 +418,15 @@ def test_accuracy_column_sets_radius(straight):
     tr = make_trace(x, np.full(len(x), 40.0))
     # 40 m off the road: inside the default 50 m radius, outside 3 x 5 m (floor 25 m)
     assert match_trace(straight, tr).matched["edge_id"].notna().all()
-    res = match_trace(straight, tr.assign(accuracy_m=5.0))
-    assert res.matched["edge_id"].isna().all()
+    # with accuracy_m = 5 m no fix has a road within its radius: an error, not NULLs
+    with pytest.raises(OffMapError, match="within 25 m of"):
+        match_trace(straight, tr.assign(accuracy_m=5.0))
+    # some fixes in reach, most not: matched, with a warning naming the share
+    acc = np.where(np.arange(len(x)) < 5, 50.0, 5.0)
+    res = match_trace(straight, tr.assign(accuracy_m=acc))
+    assert res.matched["edge_id"].notna().sum() == 5
+    assert res.stats["matched_share"] == pytest.approx(0.25)
+    assert any("only 25% of the fixes (5 of 20)" in w for w in res.stats["warnings"])
 
 
 # --------------------------------------------------------------------------- real data
@@ -642,7 +649,8 @@ def test_prob_is_low_only_where_the_fix_may_be_across_a_node():
     rng = np.random.default_rng(5)
     x = np.arange(100, 900, 5.0)
     tr = make_trace(x + rng.normal(0, 3.0, len(x)), rng.normal(0, 3.0, len(x)))
-    res = match_trace(g, tr)
+    # the graph holds every road there is: no road beyond its boundary lowers prob
+    res = match_trace(g, tr, MatchConfig(boundary_prior=0.0))
     m = res.matched
     east = (m["edge_id"] == edge_of(g, 1, 2)).to_numpy()
     west_len = g.edge_length[g.edge_index([edge_of(g, 0, 1)])[0]]
@@ -1518,3 +1526,169 @@ def test_break_reason_unroutable_and_no_candidate():
     res = match_trace(g, tr)
     assert _reasons(res) == [None, "no_candidate"]
     assert res.matched["break_reason"].iloc[: len(xa)].isna().all()
+
+
+# --------------------------------------------------------------------------- CAN checks
+@pytest.fixture(scope="module")
+def sim_can(tmp_path_factory):
+    """The 4-minute simulated drive with its CAN, matched with the CAN as logged and
+    without it (the references of the CAN checks)."""
+    from mapfeat.match.simeval import score_simulated_drive
+
+    tmp = tmp_path_factory.mktemp("simcan")
+    graph, drive, df, can = _sim_drive_with_can(tmp)
+    matcher = Matcher(graph)
+
+    def error(res):
+        sc = score_simulated_drive(graph, res, tmp, drive)
+        return float(sc.loc[sc["true_edge"] >= 0, "s_err_m"].abs().mean())
+
+    good = matcher.match(df, can)
+    gps = matcher.match(df)
+    return types.SimpleNamespace(matcher=matcher, df=df, can=can, good=good, gps=gps, error=error)
+
+
+def test_can_clock_18_s_ahead_is_found_and_corrected(sim_can):
+    # the CAN stamped in GPS time (18 s ahead of UTC): read as it is, the odometer puts
+    # the car 18 s of driving off; the leap-second offset is tried first
+    s = sim_can
+    ts = pd.to_datetime(s.can["ts"], utc=True)
+    for lag in (18.0, 95.0):  # 95 s: found by the search over the whole range
+        res = s.matcher.match(s.df, s.can.assign(ts=ts + pd.Timedelta(seconds=lag)))
+        assert res.stats["can_clock_offset"] == pytest.approx(lag, abs=0.15)
+        assert any("CAN clock offset" in w for w in res.stats["warnings"])
+        assert s.error(res) < 1.1 * s.error(s.good) < s.error(s.gps)
+
+
+def test_can_speed_in_m_per_s_is_converted_with_a_warning(sim_can):
+    s = sim_can
+    res = s.matcher.match(s.df, s.can.assign(speed_kmh=s.can["speed_kmh"] / 3.6))
+    assert any("looks like m/s" in w for w in res.stats["warnings"])
+    np.testing.assert_allclose(
+        res.matched["offset_m"].to_numpy(), s.good.matched["offset_m"].to_numpy(), atol=1e-6
+    )
+    assert not s.good.stats["warnings"]
+
+
+def test_a_can_log_that_does_not_fit_is_dropped(sim_can):
+    # another drive's speeds (here: the drive's own, shuffled) fit no clock offset
+    s = sim_can
+    rng = np.random.default_rng(0)
+    other = s.can.assign(speed_kmh=rng.permutation(s.can["speed_kmh"].to_numpy()))
+    res = s.matcher.match(s.df, other)
+    (w,) = res.stats["warnings"]
+    assert w.startswith("CAN log dropped: it does not fit the GPS")
+    assert "can_clock_offset" not in res.stats
+    pd.testing.assert_frame_equal(res.matched, s.gps.matched)
+
+
+def test_a_trace_faster_than_a_car_is_refused(straight):
+    from mapfeat.errors import TraceSpeedError
+
+    x = np.arange(0, 1000, 100.0)  # 100 m every 0.1 s: 1000 m/s
+    with pytest.raises(TraceSpeedError, match="m/s between fixes"):
+        match_trace(straight, make_trace(x, np.zeros(len(x)), dt=0.1))
+    assert match_trace(straight, make_trace(x, np.zeros(len(x)), dt=5.0)).stats["segments"] == 1
+
+
+# --------------------------------------------------------------------------- off the map
+def test_no_fix_near_a_road_is_an_error_in_both_modes(tmp_path, graph_dir, capsys):
+    from mapfeat.cli import main
+    from mapfeat.match import match_store
+    from mapfeat.store import Store
+
+    # inside the graph's extent (two parallel roads 400 m apart), 200 m from both
+    g = make_graph([(0, 0, 1, [(0, 0), (1000, 0)], True), (1, 2, 3, [(0, 400), (1000, 400)], True)])
+    gdir = g.save(tmp_path / "g2")
+    x = np.arange(100, 600, 10.0)
+    tr = make_trace(x, np.full(len(x), 200.0))
+    with pytest.raises(
+        OffMapError, match=r"no fix within 50 m of a road of the graph \(50 fixes\)"
+    ):
+        match_trace(g, tr)
+    csv = tmp_path / "trace.csv"
+    tr.assign(ts=tr["ts"].astype("int64") / 1e6).to_csv(csv, index=False)
+    out = tmp_path / "out"
+    rc = main(["match", "--graph", str(gdir), "--gps", str(csv), "--out", str(out)])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc != 0 and not out.exists()
+    assert err[-1].startswith("mapfeat match: error:") and "no fix within 50 m" in err[-1]
+    store = Store(tmp_path / "store")
+    store.write("gps", "00000001", tr, {"fingerprint": "gps-1"})
+    rows = match_store(store.root, gdir, workers=1)
+    assert rows[0]["status"] == "error" and "OffMapError" in rows[0]["reason"]
+    assert "no fix within 50 m" in rows[0]["reason"]
+    # far outside the graph: said before any candidate search
+    lon, lat = lonlat(x + 50_000, np.zeros(len(x)))
+    with pytest.raises(OffMapError, match="outside the road graph"):
+        match_trace(g, tr.assign(lon=lon, lat=lat))
+
+
+def test_prob_drops_beyond_the_graphs_boundary():
+    # a grid whose northern edge is the street at y = 500. The car drives north on the
+    # street at x = 300, leaves the graph and turns east 40 m north of the edge street,
+    # onto a street the graph does not hold: those fixes lie within the search radius
+    # of the edge street, but a road beyond the boundary is at least as likely
+    roads = [(i, i, i + 10, [(100.0 * i, 0), (100.0 * i, 500)], False) for i in range(6)]
+    roads.append((20, 20, 21, [(0, 500), (500, 500)], False))
+    g = make_graph(roads)
+    rng = np.random.default_rng(2)
+    ya = np.arange(100, 545, 10.0)
+    xc = np.arange(310, 500, 10.0)
+    x = np.r_[np.full(len(ya), 300.0), xc] + rng.normal(0, 2.0, len(ya) + len(xc))
+    y = np.r_[ya, np.full(len(xc), 540.0)] + rng.normal(0, 2.0, len(ya) + len(xc))
+    tr = make_trace(x, y)
+    beyond = (np.arange(len(x)) >= len(ya)) & (y > 535)
+    res = match_trace(g, tr)
+    p = res.matched["prob"].to_numpy()
+    assert res.matched["edge_id"].notna().sum() > beyond.sum()
+    assert np.nanmax(p[beyond]) < 0.05
+    assert np.median(p[y < 450]) > 0.9  # inside the graph: as confident as before
+    # a graph declared complete (boundary_prior = 0) keeps its confidence beyond it
+    full = match_trace(g, tr, MatchConfig(boundary_prior=0.0))
+    assert np.nanmedian(full.matched["prob"].to_numpy()[beyond]) > 0.3
+
+
+# --------------------------------------------------------------------------- --config
+def test_config_from_toml_sets_any_field_and_reaches_the_lineage(tmp_path, graph_dir, capsys):
+    import json
+
+    from mapfeat.cli import main
+    from mapfeat.match._cli import read_config
+
+    toml = tmp_path / "match.toml"
+    toml.write_text(
+        "[emission]\nsigma_z = 7.5\n[transition]\nbeta = 5.0\n"
+        "[odometry]\nenabled = false\n[can]\noffset_prior_s = [0.0]\n"
+    )
+    cfg = read_config(toml)
+    assert cfg.emission.sigma_z == 7.5 and cfg.transition.beta == 5.0
+    assert cfg.odometry.enabled is False and cfg.can.offset_prior_s == (0.0,)
+    assert cfg == MatchConfig(sigma_z=7.5, beta=5.0, odometry=False, offset_prior_s=[0.0])
+    assert MatchConfig.from_dict(cfg.to_dict()) == cfg
+    x = np.arange(100, 600, 10.0)
+    tr = make_trace(x, np.full(len(x), -2.0))
+    csv = tmp_path / "trace.csv"
+    tr.assign(ts=tr["ts"].astype("int64") / 1e6).to_csv(csv, index=False)
+    out = tmp_path / "out"
+    argv = ["match", "--graph", str(graph_dir), "--gps", str(csv), "--out", str(out)]
+    assert main([*argv, "--config", str(toml)]) == 0
+    lineage = json.loads((out / "lineage.json").read_text())
+    assert lineage["params"]["emission"]["sigma_z"] == 7.5
+    assert lineage["params"]["odometry"]["enabled"] is False
+    assert lineage["config_file"] == str(toml)
+    err = capsys.readouterr().err
+    assert "50 fixes, 50 matched (100%), 1 segment(s)" in err
+    # an unknown key or section, or a bad value: one line, non-zero exit
+    for text, says in (
+        ("[emission]\nsigma = 3\n", "unknown setting emission.sigma"),
+        ("[emissions]\nsigma_z = 3\n", "unknown section [emissions]"),
+        ("[candidates]\nk = 0\n", "CandidateConfig.k must be > 0"),
+        ("[emission\n", "not TOML"),
+    ):
+        toml.write_text(text)
+        rc = main([*argv, "--config", str(toml)])
+        lines = capsys.readouterr().err.strip().splitlines()
+        assert rc == 2 and len(lines) == 1 and says in lines[0] and str(toml) in lines[0]
+    with pytest.raises(ConfigError, match="unknown parameter 'sigma'"):
+        MatchConfig(sigma=3.0)

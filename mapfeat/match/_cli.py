@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import shutil
 import sys
@@ -11,7 +12,7 @@ from pathlib import Path
 
 from mapfeat._batchcli import add_batch_arguments, batch_drives
 
-__all__ = ["HELP", "add_arguments", "run", "write_single"]
+__all__ = ["HELP", "add_arguments", "run", "write_single", "read_config"]
 
 HELP = "map-match every GPS trace in the store (or one --gps file) onto the road graph"
 
@@ -51,6 +52,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     add_batch_arguments(parser, redo="re-match drives that are current")
     parser.add_argument(
+        "--config",
+        metavar="TOML",
+        help="matcher settings: tables named by phase ([emission], [transition], [stops], "
+        "[odometry], [can], ...; see docs/match.md); recorded in the outputs' lineage",
+    )
+    parser.add_argument(
         "--sigma-z", type=float, metavar="M", help="GPS noise sigma in m (default: estimated)"
     )
     parser.add_argument(
@@ -58,24 +65,62 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
 
 
-def _config(args: argparse.Namespace):
+def read_config(path: str | os.PathLike):
+    """Read a ``MatchConfig`` from a TOML file of tables named by phase.
+
+    Parameters
+    ----------
+    path
+        The file, e.g. ``[emission]\nsigma_z = 4.0\n[odometry]\nenabled = false``.
+
+    Returns
+    -------
+    MatchConfig
+        The configuration (fields left out keep their defaults).
+
+    Raises
+    ------
+    ConfigError
+        If the file is missing, not TOML, or names an unknown table or setting.
+    """
+    import tomllib
+
+    from mapfeat.errors import ConfigError
     from mapfeat.match.config import MatchConfig
 
-    kw = {}
+    try:
+        with open(path, "rb") as fh:
+            data = tomllib.load(fh)
+    except OSError as exc:
+        raise ConfigError(f"{path}: {exc.strerror or exc}") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{path}: not TOML: {exc}") from None
+    return MatchConfig.from_dict(data, where=str(path))
+
+
+def _config(args: argparse.Namespace):
+    from dataclasses import replace
+
+    from mapfeat.match.config import MatchConfig
+
+    config = read_config(args.config) if getattr(args, "config", None) else MatchConfig()
     if args.sigma_z is not None:
-        kw["sigma_z"] = args.sigma_z
+        config = replace(config, emission=replace(config.emission, sigma_z=args.sigma_z))
     if args.search_radius is not None:
-        kw["search_radius_m"] = args.search_radius
+        config = replace(
+            config, candidates=replace(config.candidates, search_radius_m=args.search_radius)
+        )
     if getattr(args, "no_odometry", False):
-        kw["odometry"] = False
-    return MatchConfig(**kw)
+        config = replace(config, odometry=replace(config.odometry, enabled=False))
+    return config
 
 
-def write_single(result, out_dir: str | os.PathLike, drive_id: str) -> Path:
-    """Write a ``MatchResult`` as ``OUTDIR/matched.parquet`` and ``OUTDIR/route.parquet``.
+def write_single(result, out_dir: str | os.PathLike, drive_id: str, lineage=None) -> Path:
+    """Write a ``MatchResult`` as ``OUTDIR/matched.parquet`` and ``OUTDIR/route.parquet``
+    (and ``OUTDIR/lineage.json`` with ``lineage``).
 
-    Both files are written to a temporary folder beside ``OUTDIR`` and moved into place
-    only when both are complete, so a failure leaves no partial output.
+    The files are written to a temporary folder beside ``OUTDIR`` and moved into place
+    only when all are complete, so a failure leaves no partial output.
 
     Parameters
     ----------
@@ -85,6 +130,8 @@ def write_single(result, out_dir: str | os.PathLike, drive_id: str) -> Path:
         Output folder (created if absent).
     drive_id
         Value of the ``drive_id`` column (the store tables' key).
+    lineage
+        What the outputs were made from (inputs, configuration, warnings), or ``None``.
 
     Returns
     -------
@@ -102,6 +149,8 @@ def write_single(result, out_dir: str | os.PathLike, drive_id: str) -> Path:
         raise InputError(f"{out}: exists and is not a folder")
     # an existing matched/route file is replaced only when our marker says we wrote it
     names = ("matched.parquet", "route.parquet")
+    if lineage is not None:
+        names = (*names, "lineage.json")
     marker = read_marker(out) if out.is_dir() else None
     if marker is not None and marker["kind"] != "match":
         raise OutputDirError(
@@ -122,12 +171,16 @@ def write_single(result, out_dir: str | os.PathLike, drive_id: str) -> Path:
             df.insert(0, "drive_id", drive_id)
             tbl = conform(name, df, where=f"{out / name}.parquet")
             pq.write_table(tbl, tmp / f"{name}.parquet", compression="zstd")
+        if lineage is not None:
+            text = json.dumps(lineage, indent=2, default=str) + "\n"
+            (tmp / "lineage.json").write_text(text, encoding="utf-8")
         if not out.exists():
-            write_marker(tmp, "match")
+            write_marker(tmp, "match", entries=names)
             os.replace(tmp, out)
         else:
-            for name in ("route", "matched"):
-                os.replace(tmp / f"{name}.parquet", out / f"{name}.parquet")
+            for name in ("lineage.json", "route.parquet", "matched.parquet"):
+                if name in names:
+                    os.replace(tmp / name, out / name)
             write_marker(out, "match", entries=names)
             shutil.rmtree(tmp, ignore_errors=True)
     except BaseException:
@@ -169,14 +222,24 @@ def run(args: argparse.Namespace) -> int:
 
             can, _ = read_can(args.can)
         graph = RoadGraph.load(args.graph)
-        res = Matcher(graph, config).match(df, can)
-        write_single(res, args.out, Path(args.gps).stem)
+        res = Matcher(graph, config).match(df, can)  # off the graph: MatchError
         st = res.stats
+        lineage = {
+            "inputs": {"gps": str(args.gps), "can": args.can, "graph": str(args.graph)},
+            "config_file": args.config,
+            "params": config.to_dict(),
+            "notes": list(st.get("warnings", [])),
+        }
+        write_single(res, args.out, Path(args.gps).stem, lineage)
+        matched = st["fixes"] - st.get("unmatched", st["fixes"])
+        share = matched / st["fixes"] if st["fixes"] else 0.0
         print(
-            f"match: {st['fixes']} fixes, {st.get('unmatched', st['fixes'])} unmatched, "
+            f"match: {st['fixes']} fixes, {matched} matched ({share:.0%}), "
             f"{st.get('segments', 0)} segment(s) -> {args.out}",
             file=sys.stderr,
         )
+        for w in st.get("warnings", []):
+            print(f"mapfeat match: warning: {w}", file=sys.stderr)
         return 0
     if args.out or args.can:
         raise InputError(
@@ -204,6 +267,8 @@ def run(args: argparse.Namespace) -> int:
     for r in rows:
         if r.get("status") == "error":
             print(f"mapfeat match: drive {r['drive_id']}: {r.get('reason')}", file=sys.stderr)
+        for w in r.get("warnings") or ():
+            print(f"mapfeat match: drive {r['drive_id']}: warning: {w}", file=sys.stderr)
     if counts["error"]:
         return 1 if counts["error"] < len(rows) else 2
     return 0

@@ -105,6 +105,12 @@ class CandidateConfig:
         Bounds of that per-fix radius (m).
     k
         At most this many candidates per fix, nearest first (count).
+    min_matched_share
+        A trace with a smaller share of its fixes within their search radius of a road
+        is matched with a warning (0–1). None at all is an error.
+    max_trace_speed_mps
+        A trace whose median speed between consecutive fixes exceeds this (m/s) is not
+        a car's, and is refused (0: no check).
     """
 
     search_radius_m: float = 50.0
@@ -112,11 +118,15 @@ class CandidateConfig:
     min_radius_m: float = 25.0
     max_radius_m: float = 200.0
     k: int = 16
+    min_matched_share: float = 0.5
+    max_trace_speed_mps: float = 90.0
     _positive = ("search_radius_m", "k")
 
     def __post_init__(self) -> None:
         _check(self)
         _ordered(self, "min_radius_m", "max_radius_m")
+        if self.min_matched_share > 1:
+            raise ConfigError("CandidateConfig.min_matched_share must be <= 1")
 
 
 @dataclass(frozen=True)
@@ -326,7 +336,7 @@ class PlacementConfig:
     along_sigma_gps: float = 0.7
     along_sigma_own_odometer: float = 0.4
     along_sigma_dead_reckoning: float = 0.27
-    boundary_prior: float = 0.0
+    boundary_prior: float = 0.02
 
     def __post_init__(self) -> None:
         _check(self)
@@ -413,28 +423,23 @@ class CanConfig:
         Half-width of the fine search around each candidate offset (s).
     max_fit_m
         With the CAN at its best offset, the RMS difference (m) between the odometer's
-        and the GPS's distance driven over 20-s windows; above this the CAN does not
-        fit the drive and is dropped for it (with a warning and a lineage note).
+        and the GPS's distance driven over 20-s windows (each stretch's own scale and
+        each window's level, the GPS bias, taken out); above this the CAN does not fit
+        the drive and is dropped for it, with a warning. A log that fits gives 1.5–2.5
+        m on simulated drives; another drive's log, or a wrong offset, 15–50 m.
     speed_ratio_min, speed_ratio_max
-        The CAN speed against the GPS's own speed along the route (median ratio over
-        moving stretches): outside this range the CAN speed is in another unit; a ratio
-        near 3.6 (m/s logged as km/h) is converted with a warning, any other is dropped
-        (dimensionless).
-    max_trace_speed_mps
-        A trace whose median speed between consecutive fixes exceeds this (m/s) is not
-        a car's, and is refused.
-    min_matched_share
-        A trace with fewer of its fixes within the search radius of a road warns (0–1).
+        The range (dimensionless) of the CAN log's whole distance against the matched
+        route's for km/h: where 3.6 × the ratio lies in it instead, the speed was
+        logged in m/s and is converted, with a warning. Any other wrong unit fails the
+        fit (``max_fit_m``) and the log is dropped.
     """
 
-    offset_max_s: float = 2.0
+    offset_max_s: float = 300.0
     offset_prior_s: tuple = (18.0, -18.0, 0.0)
     offset_fine_s: float = 2.0
-    max_fit_m: float = 15.0
+    max_fit_m: float = 6.0
     speed_ratio_min: float = 0.8
     speed_ratio_max: float = 1.25
-    max_trace_speed_mps: float = 90.0
-    min_matched_share: float = 0.5
 
     def __post_init__(self) -> None:
         prior = self.offset_prior_s
@@ -453,8 +458,6 @@ class CanConfig:
             if v < 0:
                 raise ConfigError(f"CanConfig.{f.name} must be >= 0, got {v!r}")
         _ordered(self, "speed_ratio_min", "speed_ratio_max")
-        if self.min_matched_share > 1:
-            raise ConfigError("CanConfig.min_matched_share must be <= 1")
 
 
 _GROUPS: dict[str, type] = {

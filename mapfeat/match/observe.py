@@ -17,7 +17,7 @@ import numpy as np
 import pandas as pd
 from numpy.lib.stride_tricks import sliding_window_view
 
-from mapfeat.errors import InputError, MatchError
+from mapfeat.errors import InputError, MatchError, OffMapError, TraceSpeedError
 from mapfeat.match.odometry import (
     CanOdometer,
     DeadReckoning,
@@ -35,6 +35,8 @@ __all__ = [
     "find_candidates",
     "estimate_sigma",
     "observe",
+    "check_extent",
+    "check_speed",
     "to_datetime",
 ]
 
@@ -536,7 +538,74 @@ def make_steps(fixes: Fixes, used: np.ndarray, sigma: float, cfg) -> Steps:
     return Steps(used, kept, hx, hy, ht, ~merged, used[gap_after])
 
 
-def observe(graph, trace: pd.DataFrame, can: pd.DataFrame | None, config, box=None):
+def check_extent(fixes: Fixes, extent) -> None:
+    """Refuse a trace none of whose fixes lies within the graph's extent (grown by the
+    fix's search radius): cheaper than a candidate search, and the message says where
+    each lies.
+
+    Parameters
+    ----------
+    fixes
+        The valid fixes.
+    extent
+        ``(xmin, ymin, xmax, ymax)`` of the graph's geometry (m), or ``None``.
+
+    Raises
+    ------
+    OffMapError
+        If no fix is within reach of the extent.
+    """
+    if extent is None or fixes.m == 0:
+        return
+    x0, y0, x1, y1 = extent
+    r = fixes.radius
+    ok = (
+        fixes.finite
+        & (fixes.x >= x0 - r)
+        & (fixes.x <= x1 + r)
+        & (fixes.y >= y0 - r)
+        & (fixes.y <= y1 + r)
+    )
+    if not ok.any():
+        raise OffMapError(
+            f"the trace lies outside the road graph: its {fixes.m} fixes span lat "
+            f"{fixes.lat.min():.5f}..{fixes.lat.max():.5f}, lon {fixes.lon.min():.5f}.."
+            f"{fixes.lon.max():.5f}, none within {float(r.max()):g} m of the graph's extent"
+        )
+
+
+def check_speed(fixes: Fixes, max_speed_mps: float) -> None:
+    """Refuse a trace whose median speed between consecutive fixes no car reaches.
+
+    Parameters
+    ----------
+    fixes
+        The valid fixes.
+    max_speed_mps
+        The limit (m/s; 0: no check).
+
+    Raises
+    ------
+    TraceSpeedError
+        If the median straight-line speed between fixes (those with Δt > 0) exceeds it.
+    """
+    if max_speed_mps <= 0 or fixes.m < 3:
+        return
+    ok = fixes.finite[1:] & fixes.finite[:-1]
+    dt = np.diff(fixes.t)[ok]
+    d = np.hypot(np.diff(fixes.x), np.diff(fixes.y))[ok]
+    moving = dt > 0
+    if moving.sum() < 2:
+        return
+    v = float(np.median(d[moving] / dt[moving]))
+    if v > max_speed_mps:
+        raise TraceSpeedError(
+            f"the trace moves at a median {v:,.0f} m/s between fixes (a car stays under "
+            f"{max_speed_mps:g} m/s): a wrong time unit, or not a drive"
+        )
+
+
+def observe(graph, trace: pd.DataFrame, can: pd.DataFrame | None, config, box=None, extent=None):
     """The observation phase of one trace.
 
     Parameters
@@ -551,26 +620,53 @@ def observe(graph, trace: pd.DataFrame, can: pd.DataFrame | None, config, box=No
         The :class:`~mapfeat.match.config.MatchConfig`.
     box
         The graph nodes' lon/lat box (``(min, max)``) for the swapped-columns check.
+    extent
+        The graph's ``(xmin, ymin, xmax, ymax)`` (m) for the off-map check.
 
     Returns
     -------
     Observation
         The fixes, candidates, σ_z, dead reckoning and steps.
+
+    Raises
+    ------
+    OffMapError
+        If the trace has rows but no fix within reach of a road.
+    TraceSpeedError
+        If the trace moves faster than a car.
+    MatchError
+        If lat and lon look swapped, or no row has a readable time and position.
     """
     fixes = read_fixes(graph, trace, config.candidates)
     check_not_swapped(box, fixes.lat, fixes.lon)
+    if fixes.n and not fixes.m:
+        raise MatchError(f"no usable fix: none of the {fixes.n} rows has a time and a position")
+    check_extent(fixes, extent)
+    check_speed(fixes, config.candidates.max_trace_speed_mps)
     odom, dr = read_dead_reckoning(fixes, can, config.odometry)
     cands = find_candidates(
         graph, fixes.x, fixes.y, fixes.radius, config.candidates.k, fixes.finite
     )
     sigma = estimate_sigma(cands, config.emission)
     used = np.flatnonzero(cands.has)
+    notes = []
+    if fixes.m and not len(used):
+        raise OffMapError(
+            f"no fix within {float(fixes.radius.max()):g} m of a road of the graph "
+            f"({fixes.m} fixes)"
+        )
+    share = len(used) / max(fixes.m, 1)
+    if fixes.m and share < config.candidates.min_matched_share:
+        notes.append(
+            f"only {share:.0%} of the fixes ({len(used)} of {fixes.m}) lie within "
+            f"{float(fixes.radius.max()):g} m of a road of the graph"
+        )
     n0 = len(used)
     used = _drop_jumps(fixes, used, sigma, config.outliers)
     jumps = n0 - len(used)
     used, parked = _drop_excursions(fixes, used, dr, odom, config.outliers)
     steps = make_steps(fixes, used, sigma, config)
-    return Observation(fixes, cands, sigma, steps, odom, dr, jumps, parked)
+    return Observation(fixes, cands, sigma, steps, odom, dr, jumps, parked, tuple(notes))
 
 
 # ---------------------------------------------------------------------- helpers

@@ -30,6 +30,10 @@ __all__ = [
     "RouteGrid",
     "route_grid",
     "fit_along_route",
+    "check_can",
+    "clock_fit_rms",
+    "speed_ratio",
+    "scaled_odometer",
 ]
 
 
@@ -591,3 +595,198 @@ class _Normal:
         S = self.Ngg - Ngl @ X[:, 1:]
         xg = np.linalg.solve(S, self.gg - Ngl @ X[:, 0])
         return np.concatenate([X[:, 0] - X[:, 1:] @ xg, xg])
+
+
+def _shifted(odometer: CanOdometer, by_s: float) -> CanOdometer:
+    """The odometer read ``by_s`` seconds later: ``at(t)`` gives the original's
+    ``at(t + by_s)``."""
+    if by_s == 0:
+        return odometer
+    return CanOdometer(
+        odometer.t - by_s, odometer.odo, odometer.gap, odometer.yaw, odometer.yaw_gap
+    )
+
+
+def scaled_odometer(odometer: CanOdometer, factor: float) -> CanOdometer:
+    """The odometer with its speed multiplied by ``factor`` (a unit conversion).
+
+    Parameters
+    ----------
+    odometer
+        The CAN integrals.
+    factor
+        Speed factor (3.6: m/s logged as km/h).
+
+    Returns
+    -------
+    CanOdometer
+        Distance and heading turned, both proportional to the speed, scaled.
+    """
+    yaw = odometer.yaw * factor if odometer.yaw is not None else None
+    return CanOdometer(odometer.t, odometer.odo * factor, odometer.gap, yaw, odometer.yaw_gap)
+
+
+def clock_fit_rms(
+    odometer: CanOdometer, t, s, piece, offset_s: float, window_s: float = 20.0
+) -> tuple[float, int]:
+    """How well the odometer read at ``t + offset_s`` follows the fixes' along-route
+    positions: the RMS (m) of the residual after each unbroken stretch's scale (clipped
+    to 0.8–1.25) and each ``window_s`` window's level (the GPS bias) are taken out.
+
+    Parameters
+    ----------
+    odometer
+        The CAN integrals.
+    t, s, piece
+        Fix times (s), along-route positions (m) and stretch of route of each.
+    offset_s
+        Offset tried (s).
+    window_s
+        Window of one level of the GPS bias (s).
+
+    Returns
+    -------
+    tuple
+        RMS (m; ``inf`` with fewer than 30 fixes under the odometer) and the number of
+        fixes it is over.
+    """
+    tt = np.asarray(t, dtype=np.float64) + offset_s
+    g = _at(odometer.t, odometer.gap, tt)
+    s = np.asarray(s, dtype=np.float64)
+    ok = (g % 2 == 0) & np.isfinite(s)
+    if ok.sum() < 30:
+        return float("inf"), int(ok.sum())
+    _, grp = np.unique(np.column_stack([np.asarray(piece)[ok], g[ok]]), axis=0, return_inverse=True)
+    grp = grp.ravel()
+    ng = int(grp.max()) + 1
+    x = np.interp(tt[ok], odometer.t, odometer.odo)
+    y = s[ok]
+    n = np.bincount(grp, minlength=ng).astype(np.float64)
+    xc = x - (np.bincount(grp, x, ng) / n)[grp]
+    yc = y - (np.bincount(grp, y, ng) / n)[grp]
+    sxx = np.bincount(grp, xc * xc, ng)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        k = np.where(sxx > 1e-9, np.bincount(grp, xc * yc, ng) / sxx, 1.0)
+    r = y - np.clip(k, 0.8, 1.25)[grp] * x
+    _, win = np.unique(
+        np.column_stack([grp, np.floor(tt[ok] / window_s)]), axis=0, return_inverse=True
+    )
+    win = win.ravel()
+    nw = int(win.max()) + 1
+    r = r - (np.bincount(win, r, nw) / np.bincount(win, minlength=nw))[win]
+    return float(np.sqrt(np.mean(r * r))), int(ok.sum())
+
+
+def speed_ratio(odometer: CanOdometer, t, s, piece) -> float | None:
+    """The whole distance the CAN speed integrates to, against the whole distance along
+    the matched route (``None`` where the route covers under 200 m). Over whole logs,
+    the ratio does not depend on the clocks' offset.
+
+    Parameters
+    ----------
+    odometer
+        The CAN integrals.
+    t, s, piece
+        Fix times (s), along-route positions (m) and stretch of route of each.
+
+    Returns
+    -------
+    float or None
+        1 for a CAN speed in km/h; 1/3.6 for m/s logged as km/h.
+    """
+    s = np.asarray(s, dtype=np.float64)
+    piece = np.asarray(piece)
+    ok = np.flatnonzero(np.isfinite(s))
+    if len(ok) < 2:
+        return None
+    cut = np.r_[0, np.flatnonzero(np.diff(piece[ok])) + 1, len(ok)]
+    ds = float(np.sum(s[ok[cut[1:] - 1]] - s[ok[cut[:-1]]]))
+    if ds < 200.0:
+        return None
+    return float(odometer.odo[-1] - odometer.odo[0]) / ds
+
+
+def check_can(odometer: CanOdometer, t, s, piece, cfg):
+    """Check a CAN log against the drive's GPS before its dead reckoning is used: the
+    speed's unit, then the clock's offset (the leap-second offsets tried first, then a
+    search over ± ``offset_max_s``), then the fit at that offset.
+
+    Parameters
+    ----------
+    odometer
+        The CAN integrals.
+    t, s, piece
+        The reliable fixes' times (s), along-route positions without the odometer (m)
+        and stretches of route.
+    cfg
+        The :class:`~mapfeat.match.config.CanConfig`.
+
+    Returns
+    -------
+    tuple
+        ``(odometer, offset, notes)``: the odometer to use (converted where its unit
+        was wrong; ``None``: dropped), the clock offset (s; ``None``: not estimated)
+        and warnings, one line each.
+    """
+    notes: list[str] = []
+    ratio = speed_ratio(odometer, t, s, piece)
+    if ratio is not None and cfg.speed_ratio_min <= ratio * 3.6 <= cfg.speed_ratio_max:
+        odometer = scaled_odometer(odometer, 3.6)
+        notes.append(
+            f"CAN speed_kmh looks like m/s (the log's distance is {ratio:.2f} x the "
+            "route's): converted to km/h"
+        )
+    offset = None
+    if cfg.offset_max_s > 0:
+        offset = _search_offset(odometer, t, s, piece, cfg)
+    rms, n = clock_fit_rms(odometer, t, s, piece, offset or 0.0)
+    if offset is not None and n < max(30, len(t) // 2):
+        rms = float("inf")  # the logs barely overlap at that offset: not a fit
+    if n >= 30 and rms > cfg.max_fit_m:
+        at = f"{offset:+.1f} s" if offset is not None else "any offset within the search"
+        return (
+            None,
+            None,
+            (
+                *notes,
+                f"CAN log dropped: it does not fit the GPS at {at} (RMS {rms:.1f} m along the "
+                f"route, limit {cfg.max_fit_m:g} m): another drive's log, or a clock offset "
+                f"beyond ±{cfg.offset_max_s:g} s",
+            ),
+        )
+    if offset is not None and abs(offset) > cfg.offset_fine_s:
+        notes.append(f"CAN clock offset {offset:+.2f} s against the GPS: corrected")
+    return odometer, offset, tuple(notes)
+
+
+def _search_offset(odometer: CanOdometer, t, s, piece, cfg) -> float | None:
+    """The CAN clock's offset: refined around each prior offset first; a coarse search
+    over the whole range only where none of those fits."""
+    fine = min(cfg.offset_fine_s, cfg.offset_max_s)
+    # an offset is judged only where the odometer covers half the fixes or more: over a
+    # few fixes at the ends of the logs, noise fits by chance
+    least = max(30, len(t) // 2)
+
+    def rms(d: float) -> float:
+        r, n = clock_fit_rms(odometer, t, s, piece, d)
+        return r if n >= least else float("inf")
+
+    found = []
+    for p in cfg.offset_prior_s:
+        if abs(p) > cfg.offset_max_s:
+            continue
+        d = can_clock_offset(_shifted(odometer, p), t, s, piece, fine)
+        if d is not None:
+            found.append((rms(p + d), p + d))
+    if not any(r <= cfg.max_fit_m for r, _ in found) and cfg.offset_max_s > fine:
+        grid = np.arange(-cfg.offset_max_s, cfg.offset_max_s + 0.5, 1.0)
+        fit = np.array([rms(float(g)) for g in grid])
+        if np.isfinite(fit).any():
+            g = float(grid[int(np.argmin(fit))])
+            d = can_clock_offset(_shifted(odometer, g), t, s, piece, fine)
+            d = g + d if d is not None else g
+            found.append((rms(d), d))
+    found = [f for f in found if np.isfinite(f[0])]
+    if not found:
+        return None
+    return min(found)[1]

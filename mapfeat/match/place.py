@@ -25,7 +25,13 @@ from scipy.special import ndtr
 from mapfeat.match.config import MATCHED_COLUMNS
 from mapfeat.match.lattice import Decoded
 from mapfeat.match.observe import Observation, to_datetime
-from mapfeat.match.odometry import DeadReckoning, can_clock_offset, fit_along_route, route_grid
+from mapfeat.match.odometry import (
+    DeadReckoning,
+    check_can,
+    dead_reckoning,
+    fit_along_route,
+    route_grid,
+)
 from mapfeat.match.stops import stop_before_nodes
 
 __all__ = ["Placement", "place", "matched_frame", "empty_matched", "route_frame"]
@@ -48,6 +54,8 @@ class Placement:
         Probability that the fix is on its edge, float64[m].
     can_offset
         The CAN clock's offset used (s; read the CAN at t + offset), or ``None``.
+    notes
+        Warnings (one line each): a CAN log dropped or converted.
     """
 
     edge: np.ndarray
@@ -58,6 +66,7 @@ class Placement:
     segment: np.ndarray
     prob: np.ndarray
     can_offset: float | None
+    notes: tuple[str, ...] = ()
 
 
 @dataclass(frozen=True)
@@ -81,7 +90,9 @@ class _Route:
         return cls(allr, base, cum, s_k)
 
 
-def place(graph, edge_len, stop_node, config, obs: Observation, dec: Decoded) -> Placement:
+def place(
+    graph, edge_len, stop_node, config, obs: Observation, dec: Decoded, extent=None
+) -> Placement:
     """Place every fix with candidates on the decoded route.
 
     Parameters
@@ -96,6 +107,8 @@ def place(graph, edge_len, stop_node, config, obs: Observation, dec: Decoded) ->
         The :class:`~mapfeat.match.config.MatchConfig`.
     obs, dec
         The observation and the decoded lattice.
+    extent
+        The graph's ``(xmin, ymin, xmax, ymax)`` (m): ``prob`` is lowered near it.
 
     Returns
     -------
@@ -126,7 +139,7 @@ def place(graph, edge_len, stop_node, config, obs: Observation, dec: Decoded) ->
     route = _Route.of(dec, edge_len)
     # each fix's placement error along the route, as a fraction of sigma
     along = np.full(m, config.placement.along_sigma_gps)
-    s, sg, offset = _fit(graph, stop_node, config, obs, dec, route, fixes, mid_chosen, along)
+    s, sg, offset, notes = _fit(graph, stop_node, config, obs, dec, route, fixes, mid_chosen, along)
     r0 = route.base[sg]
     r1 = route.base[sg + 1] - 1
     k = np.clip(np.searchsorted(route.cum, s, side="left") - 1, r0, r1)  # a node: edge in
@@ -141,7 +154,11 @@ def place(graph, edge_len, stop_node, config, obs: Observation, dec: Decoded) ->
     # x its placement along the route is on this side of the edge's end nodes
     on = f_e >= 0
     f_prob[on] *= _side_probability(f_o[on], edge_len[f_e[on]], obs.sigma * along[on])
-    return Placement(f_e, f_o, f_px, f_py, f_d, f_seg, f_prob, offset)
+    p_out = config.placement.boundary_prior
+    if extent is not None and p_out > 0 and on.any():
+        fx = obs.fixes
+        f_prob[on] *= _inside_probability(fx.x[on], fx.y[on], f_d[on], extent, obs.sigma, p_out)
+    return Placement(f_e, f_o, f_px, f_py, f_d, f_seg, f_prob, offset, notes)
 
 
 def _fit(graph, stop_node, config, obs, dec, route: _Route, fixes, mid_chosen, along):
@@ -228,19 +245,18 @@ def _fit(graph, stop_node, config, obs, dec, route: _Route, fixes, mid_chosen, a
             fit[i0:i1] = isotonic_regression(y_, weights=wgt[i0:i1]).x
     dr = obs.dr
     offset = None
-    if obs.odometer is not None and config.can.offset_max_s > 0:
-        # the CAN clock against the GPS's, from the fit without the odometer; the
-        # dead reckoning is then read at the shifted times
+    notes: tuple = ()
+    if obs.odometer is not None:
+        # the CAN against the GPS (unit, clock offset, fit), from the fit without the
+        # odometer; the dead reckoning is then read at the shifted times
         reliable = wgt >= 1.0
-        offset = can_clock_offset(
-            obs.odometer,
-            t_s[fixes[reliable]],
-            fit[reliable],
-            piece[reliable],
-            config.can.offset_max_s,
+        odom, offset, notes = check_can(
+            obs.odometer, t_s[fixes[reliable]], fit[reliable], piece[reliable], config.can
         )
-        if offset is not None:
-            dr = obs.odometer.at(t_s + offset)
+        if odom is None:  # dropped: as without a CAN log
+            dr = _gps_speed_dead_reckoning(obs, oc)
+        elif offset is not None or odom is not obs.odometer:
+            dr = odom.at(t_s + (offset or 0.0))
     fcfg = oc
     dr_along = pc.along_sigma_dead_reckoning
     if (
@@ -289,7 +305,29 @@ def _fit(graph, stop_node, config, obs, dec, route: _Route, fixes, mid_chosen, a
             fit[i0:i1] = stop_before_nodes(
                 ti, fit[i0:i1], v, stop_s, snap, config.stops.stop_gap_m, v_stop=0.6
             )
-    return fit, sg, offset
+    return fit, sg, offset, notes
+
+
+def _inside_probability(x, y, d, extent, sigma: float, p_out: float) -> np.ndarray:
+    """Probability that the fix's road is the matched one (at ``d`` m), not a road
+    beyond the graph's ``extent``: such a road, present with prior ``p_out``, lies at
+    least the fix's distance from the extent away (0 for a fix outside it); the two
+    compete by their Gaussian emissions of ``sigma``."""
+    x0, y0, x1, y1 = extent
+    inside = np.minimum.reduce([x - x0, x1 - x, y - y0, y1 - y])
+    b = np.maximum(inside, 0.0)
+    e_m = np.exp(-0.5 * (d / sigma) ** 2)
+    e_out = p_out * np.exp(-0.5 * (b / sigma) ** 2)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(e_m + e_out > 0, e_m / (e_m + e_out), 0.0)
+
+
+def _gps_speed_dead_reckoning(obs: Observation, oc):
+    """Dead reckoning from the trace's own GPS speed, if it has one (the CAN dropped)."""
+    f = obs.fixes
+    if not oc.enabled or f.speed_kmh is None or f.m < 2:
+        return None
+    return dead_reckoning(f.t, gps_speed_kmh=f.speed_kmh)
 
 
 def _own_odometer(m: int, fixes: np.ndarray, fit: np.ndarray, piece: np.ndarray):

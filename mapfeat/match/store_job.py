@@ -14,7 +14,7 @@ import os
 from pathlib import Path
 
 from mapfeat._codehash import stage_code
-from mapfeat.errors import InputError, MatchError
+from mapfeat.errors import InputError
 from mapfeat.graph.folder import graph_digest
 from mapfeat.match.config import MatchConfig
 
@@ -100,15 +100,18 @@ def _match_task(state: dict, drive_id: str) -> dict:
         can_fp = _can_fp(store, drive_id, config)
         # the CAN speed and steering: dead reckoning between the fixes (docs/match.md)
         can = store.read("can", drive_id) if can_fp is not None else None
+        # a trace off the graph raises here, as in ``mapfeat match --gps``
         res = state["matcher"].match(gps, can)
-        if len(gps) and res.matched["edge_id"].isna().all():
-            raise MatchError(f"no fix within {config.candidates.search_radius_m:g} m of a road")
         manifest = {
             "fingerprint": fp,
             "inputs": {"gps": _gps_fp(store, drive_id), "can": can_fp},
             "graph": state["digest"],
             "params": config.to_dict(),
-            "stats": {k: v for k, v in res.stats.items() if not k.endswith("_s")},
+            "stats": {
+                k: v for k, v in res.stats.items() if not k.endswith("_s") and k != "warnings"
+            },
+            # what the matcher doubted or dropped (a CAN log, fixes off the graph)
+            "notes": list(res.stats.get("warnings", [])),
         }
         # route first: a matched partition that is current implies its route is too
         store.write("route", drive_id, res.route, manifest)
@@ -127,6 +130,7 @@ def _match_task(state: dict, drive_id: str) -> dict:
         "fixes": res.stats.get("fixes", 0),
         "unmatched": res.stats.get("unmatched", 0),
         "segments": res.stats.get("segments", 0),
+        "warnings": list(res.stats.get("warnings", [])),
     }
 
 

@@ -97,6 +97,10 @@ class Matcher:
         # over every node: 6 ms a trace on a 150,000-edge graph)
         ll = np.asarray(graph.node_lonlat, dtype=np.float64)
         self._lonlat_box = (ll.min(axis=0), ll.max(axis=0)) if len(ll) else None
+        # the geometry's box in the projection: the off-map check, and prob near the
+        # graph's boundary (roads beyond it are not in the graph)
+        gxy = np.asarray(graph.geom_xy, dtype=np.float64)
+        self.extent = (*gxy.min(axis=0), *gxy.max(axis=0)) if len(gxy) else None
         # build the graph's spatial index for the default radius now, once per matcher
         gxy = np.asarray(graph.geom_xy[:1], dtype=np.float64)
         graph.nearest_edges(gxy[:, 0], gxy[:, 1], config.candidates.search_radius_m, k=1)
@@ -117,7 +121,7 @@ class Matcher:
             The matched fixes and the route.
         """
         t0 = time.perf_counter()
-        obs = observe(self.graph, trace, can, self.config, self._lonlat_box)
+        obs = observe(self.graph, trace, can, self.config, self._lonlat_box, self.extent)
         t1 = time.perf_counter()
         dec = self.lattice.decode(obs)
         t2 = time.perf_counter()
@@ -128,17 +132,19 @@ class Matcher:
             "kept": len(obs.steps.kept),
             "sigma_z": obs.sigma,
             "parked": obs.parked,
+            "matched_share": int(obs.cands.has.sum()) / max(obs.fixes.m, 1),
         }
         timing = {"candidates_s": t1 - t0, "routing_s": t2 - t1, "viterbi_s": 0.0}
         if dec is None:
             matched = empty_matched(trace, obs.fixes.n)
-            stats.update(beta=math.nan, segments=0, unmatched=obs.fixes.n)
+            stats.update(beta=math.nan, segments=0, unmatched=obs.fixes.n, warnings=[])
             return MatchResult(matched, route_frame([], []), {**stats, **timing, "output_s": 0.0})
-        pl = place(self.graph, self.edge_len, self.stop_node, self.config, obs, dec)
+        pl = place(self.graph, self.edge_len, self.stop_node, self.config, obs, dec, self.extent)
         matched = matched_frame(self.graph, self.edge_ids, trace, obs, pl, dec.break_reason)
         stats.update(outliers=dec.outliers + obs.jumps, kept=len(dec.steps.kept))
         if pl.can_offset is not None:
             stats["can_clock_offset"] = pl.can_offset
+        stats["warnings"] = [*obs.notes, *pl.notes]
         stats.update(
             beta=dec.beta,
             segments=len(dec.routes),
