@@ -403,3 +403,18 @@ def test_comma2k19_bad_values_are_dropped_or_refused(tmp_path):
     (g / "t").write_bytes(b"garbage, not an npy file")
     with pytest.raises(DriveLogError, match=r"live_gnss_ublox/t: not a numpy array"):
         import_comma2k19(seg, tmp_path / "src2")
+
+
+def test_comma2k19_route_folder_imports_each_segment(tmp_path, capsys):
+    import shutil
+
+    seg = make_segment(tmp_path, video=False)
+    shutil.copytree(seg, seg.parent / "41")
+    route = seg.parent
+    assert main(["import", "comma2k19", str(route), "--out", str(tmp_path / "src")]) == 0
+    out = capsys.readouterr().out
+    assert "40: no video.hevc" in out and "41: no video.hevc" in out
+    names = sorted(p.name for p in (tmp_path / "src" / "drives").iterdir())
+    assert names == [SAFE_ID, SAFE_ID.replace("--40", "--41")]
+    rc = main(["import", "comma2k19", str(route), "--out", str(tmp_path / "x"), "--drive-id", "a"])
+    assert rc == 2 and "holds 2 segments" in capsys.readouterr().err

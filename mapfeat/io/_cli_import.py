@@ -41,7 +41,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "speed and steering (boot clock put on UTC from the GNSS pairs), frames from "
         "video.hevc (PyAV, the mapfeat[video] extra) or frame times only.",
     )
-    c.add_argument("segment", metavar="SEGMENT_DIR", help="e.g. Chunk_1/<route>/40")
+    c.add_argument(
+        "segment",
+        metavar="SEGMENT_DIR",
+        help="a segment folder (Chunk_1/<route>/40), or a route folder: each numbered segment",
+    )
     _common(c)
     c.add_argument(
         "--drive-id", default=None, help="drive id (default: <route>--<segment>, made safe)"
@@ -106,7 +110,8 @@ def _report(fmt: str, out: str, drives: dict, notes: list[str]) -> None:
 
 def run(args: argparse.Namespace) -> int:
     if args.format == "comma2k19":
-        from mapfeat.io.comma2k19 import Comma2k19Config, import_comma2k19
+        from mapfeat.errors import InputError
+        from mapfeat.io.comma2k19 import Comma2k19Config, import_comma2k19, segment_dirs
 
         cfg = Comma2k19Config(
             fps=args.fps,
@@ -114,10 +119,20 @@ def run(args: argparse.Namespace) -> int:
             image_size=args.image_size,
             jpeg_quality=args.jpeg_quality,
         )
-        res = import_comma2k19(
-            args.segment, args.out, drive_id=args.drive_id, config=cfg, force=args.force
-        )
-        _report("comma2k19", args.out, {res["drive_id"]: res["rows"]}, res["notes"])
+        segs = segment_dirs(args.segment)
+        if args.drive_id and len(segs) > 1:
+            raise InputError(
+                f"--drive-id names one drive, but {args.segment} holds {len(segs)} segments"
+            )
+        drives, notes = {}, []
+        for seg in segs:
+            res = import_comma2k19(
+                seg, args.out, drive_id=args.drive_id, config=cfg, force=args.force
+            )
+            drives[res["drive_id"]] = res["rows"]
+            prefix = f"{seg.name}: " if len(segs) > 1 else ""
+            notes += [prefix + n for n in res["notes"]]
+        _report("comma2k19", args.out, drives, notes)
     elif args.format == "drive360":
         from mapfeat.io.drive360 import DEFAULT_START, import_drive360
 

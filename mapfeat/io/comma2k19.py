@@ -36,6 +36,8 @@ __all__ = [
     "read_segment",
     "boot_to_utc",
     "frame_steps",
+    "segment_dirs",
+    "default_drive_id",
     "GNSS_SOURCES",
 ]
 
@@ -288,6 +290,27 @@ def _frames(seg: dict, offset: float, cfg: Comma2k19Config) -> tuple[pd.DataFram
         }
     )
     return df, note
+
+
+def segment_dirs(path: str | os.PathLike[str]) -> list[Path]:
+    """The segment folders of ``path``: itself when it holds ``processed_log/``, else its
+    numbered sub-folders that do (a route folder ``<dongle>|<time>/`` holds ``0/``, ``1/``…).
+
+    Raises
+    ------
+    DriveLogError
+        Neither a segment nor a route folder.
+    """
+    p = Path(path)
+    if (p / "processed_log").is_dir():
+        return [p]
+    if p.is_dir():
+        subs = [d for d in p.iterdir() if d.name.isdigit() and (d / "processed_log").is_dir()]
+        if subs:
+            return sorted(subs, key=lambda d: int(d.name))
+    raise DriveLogError(
+        f"{p}: not a comma2k19 segment folder (no processed_log/) nor a route folder of them"
+    )
 
 
 def default_drive_id(segment_dir: str | os.PathLike[str]) -> str:
