@@ -1,11 +1,13 @@
 """Evaluation of driving models (paper Sec. 4.2): accuracy ``A``, comfort ``C``,
-human-likeness ``H``, scenario subsets, error diagnosis, PID baseline and the report.
+human-likeness ``H``, scenario subsets, error diagnosis, PID baseline, reference
+baselines, block-bootstrap intervals of the differences, and the report.
 
 See ``docs/evaluate.md`` for every definition.
 """
 
 from __future__ import annotations
 
+from mapfeat.evaluate.baselines import Baseline, run_baselines
 from mapfeat.evaluate.config import EvalConfig
 from mapfeat.evaluate.pipeline import (
     EvalResult,
@@ -17,6 +19,8 @@ from mapfeat.evaluate.pipeline import (
 )
 
 __all__ = [
+    "Baseline",
+    "run_baselines",
     "EvalConfig",
     "EvalResult",
     "RunPredictions",
