@@ -225,3 +225,27 @@ def test_node_with_a_coordinate_that_is_not_a_number(tmp_path, capsys, bad):
     rc, out, err = run_cli(["--osm", str(p), "--out", str(tmp_path / "g")], capsys)
     assert rc == 2 and "Traceback" not in err and len(err.strip().splitlines()) == 1
     assert "nan.osm: node 2" in err and not (tmp_path / "g").exists()
+
+
+def test_out_and_back_way_and_straight_duplicates_get_a_new_vertex(tmp_path):
+    # way 5 is 1-2-1 (a loop with one interior node); ways 6 and 7 both run 3-4 straight:
+    # the loop needs a second cut and the duplicate a vertex to cut at, in the middle of
+    # a segment, as a new node with an id below every id in use
+    nodes = {1: (8.0, 47.0), 2: (8.001, 47.0), 3: (8.0, 47.001), 4: (8.001, 47.001)}
+    res = {"highway": "residential"}
+    p = tmp_path / "dup.osm"
+    p.write_text(osm_xml(nodes, [(5, [1, 2, 1], res), (6, [3, 4], res), (7, [3, 4], res)]))
+    g = build_graph(p, QUIET)
+    assert_simple(g)
+    c = g.meta["counts"]
+    assert (c["loops_split"], c["parallel_roads_split"], c["vertices_added"]) == (1, 1, 2)
+    assert sorted(g.node_id.tolist()) == [-2, -1, 1, 2, 3, 4]
+    mids = g.node_lonlat[g.node_index([-1, -2])]
+    # the added vertices lie halfway along a segment: (1, 2) for the loop, (3, 4) for way 7
+    np.testing.assert_allclose(sorted(mids.tolist()), [[8.0005, 47.0], [8.0005, 47.001]], atol=1e-9)
+    assert g.n_edges == 2 * (3 + 1 + 2)
+    # lengths add up: the loop is 1-2 twice; ways 6 and 7 are each 3-4 (at 111 m further
+    # north: 2e-5 shorter)
+    one = g.edge_length[g.edge_osm_way_id == 6].sum() / 2
+    assert g.edge_length[g.edge_osm_way_id == 5].sum() / 2 == pytest.approx(2 * one, rel=1e-4)
+    assert g.edge_length[g.edge_osm_way_id == 7].sum() / 2 == pytest.approx(one, rel=1e-9)

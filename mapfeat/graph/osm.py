@@ -499,7 +499,7 @@ def _split_loops(seg_of, is_b, u_ref, v_ref, coords, offsets, rev, vertex_ids):
     The pieces count as positions along their way: edges stay ordered by (way,
     position along the way, forward before backward).
     """
-    s = split_loops(u_ref, v_ref, coords, offsets, rev, vertex_ids=vertex_ids)
+    s = split_loops(u_ref, v_ref, coords, offsets, rev, vertex_ids=vertex_ids, used_ids=vertex_ids)
     counts = {
         "loops_split": s.loops,
         "parallel_roads_split": s.parallel,

@@ -173,7 +173,7 @@ def split_loops(
     next_id = int(min(lows)) - 1
 
     extra_xy: list[np.ndarray] = []  # geometries of the cut edges, appended after coords
-    base = coords.shape[0]
+    nxt = coords.shape[0]  # index the next appended geometry starts at
     # per piece: source edge, piece number, first and last vertex (extended index), ends
     p_src, p_k, p_n, p_first, p_last, p_u, p_v = [], [], [], [], [], [], []
     added = 0
@@ -197,8 +197,9 @@ def split_loops(
                 ends.append(next_id)
                 next_id -= 1
         ends.append(int(v[c]))
-        start = base + sum(len(g) for g in extra_xy)
+        start = nxt
         extra_xy.append(xy)
+        nxt += xy.shape[0]
         for k in range(pieces):
             p_src.append(c)
             p_k.append(k)
@@ -210,8 +211,9 @@ def split_loops(
         t = int(rev[c])
         if t >= 0:  # the twin: the same cuts, reversed
             n = xy.shape[0]
-            start_t = start + n
+            start_t = nxt
             extra_xy.append(xy[::-1])
+            nxt += n
             for k in range(pieces):
                 j = pieces - 1 - k  # the canonical piece this one reverses
                 p_src.append(t)
