@@ -1586,9 +1586,13 @@ def test_a_trace_faster_than_a_car_is_refused(straight):
     from mapfeat.errors import TraceSpeedError
 
     x = np.arange(0, 1000, 100.0)  # 100 m every 0.1 s: 1000 m/s
-    with pytest.raises(TraceSpeedError, match="m/s between fixes"):
+    with pytest.raises(TraceSpeedError, match=r"1,00\d m/s between fixes"):
         match_trace(straight, make_trace(x, np.zeros(len(x)), dt=0.1))
-    assert match_trace(straight, make_trace(x, np.zeros(len(x)), dt=5.0)).stats["segments"] == 1
+    # 100 m/s: matched, with a warning
+    res = match_trace(straight, make_trace(x, np.zeros(len(x)), dt=1.0))
+    assert any("faster than a car" in w for w in res.stats["warnings"])
+    res = match_trace(straight, make_trace(x, np.zeros(len(x)), dt=5.0))
+    assert res.stats["segments"] == 1 and not res.stats["warnings"]
 
 
 # --------------------------------------------------------------------------- off the map

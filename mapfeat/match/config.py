@@ -109,8 +109,11 @@ class CandidateConfig:
         A trace with a smaller share of its fixes within their search radius of a road
         is matched with a warning (0–1). None at all is an error.
     max_trace_speed_mps
-        A trace whose median speed between consecutive fixes exceeds this (m/s) is not
-        a car's, and is refused (0: no check).
+        A trace whose median straight-line speed between consecutive fixes exceeds this
+        (m/s) is matched with a warning: no car keeps that up (0: no check).
+    refuse_trace_speed_mps
+        Above this median speed (m/s) the trace is refused: a wrong time unit, or not a
+        drive (0: no check).
     """
 
     search_radius_m: float = 50.0
@@ -120,6 +123,7 @@ class CandidateConfig:
     k: int = 16
     min_matched_share: float = 0.5
     max_trace_speed_mps: float = 90.0
+    refuse_trace_speed_mps: float = 300.0
     _positive = ("search_radius_m", "k")
 
     def __post_init__(self) -> None:

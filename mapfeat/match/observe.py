@@ -574,35 +574,44 @@ def check_extent(fixes: Fixes, extent) -> None:
         )
 
 
-def check_speed(fixes: Fixes, max_speed_mps: float) -> None:
-    """Refuse a trace whose median speed between consecutive fixes no car reaches.
+def check_speed(fixes: Fixes, warn_mps: float, refuse_mps: float) -> str | None:
+    """Check a trace's median speed between consecutive fixes against a car's.
 
     Parameters
     ----------
     fixes
         The valid fixes.
-    max_speed_mps
-        The limit (m/s; 0: no check).
+    warn_mps, refuse_mps
+        Above ``warn_mps`` (m/s) a warning, above ``refuse_mps`` an error (0: no check).
+
+    Returns
+    -------
+    str or None
+        The warning, if any.
 
     Raises
     ------
     TraceSpeedError
-        If the median straight-line speed between fixes (those with Δt > 0) exceeds it.
+        If the median straight-line speed between fixes (those with Δt > 0) exceeds
+        ``refuse_mps``.
     """
-    if max_speed_mps <= 0 or fixes.m < 3:
-        return
+    if fixes.m < 3 or not (warn_mps > 0 or refuse_mps > 0):
+        return None
     ok = fixes.finite[1:] & fixes.finite[:-1]
     dt = np.diff(fixes.t)[ok]
     d = np.hypot(np.diff(fixes.x), np.diff(fixes.y))[ok]
     moving = dt > 0
     if moving.sum() < 2:
-        return
+        return None
     v = float(np.median(d[moving] / dt[moving]))
-    if v > max_speed_mps:
+    said = f"the trace moves at a median {v:,.0f} m/s between fixes"
+    if refuse_mps > 0 and v > refuse_mps:
         raise TraceSpeedError(
-            f"the trace moves at a median {v:,.0f} m/s between fixes (a car stays under "
-            f"{max_speed_mps:g} m/s): a wrong time unit, or not a drive"
+            f"{said} (refused above {refuse_mps:g} m/s): a wrong time unit, or not a drive"
         )
+    if warn_mps > 0 and v > warn_mps:
+        return f"{said}: faster than a car (over {warn_mps:g} m/s); is the time unit right?"
+    return None
 
 
 def observe(graph, trace: pd.DataFrame, can: pd.DataFrame | None, config, box=None, extent=None):
@@ -642,14 +651,15 @@ def observe(graph, trace: pd.DataFrame, can: pd.DataFrame | None, config, box=No
     if fixes.n and not fixes.m:
         raise MatchError(f"no usable fix: none of the {fixes.n} rows has a time and a position")
     check_extent(fixes, extent)
-    check_speed(fixes, config.candidates.max_trace_speed_mps)
+    cc = config.candidates
+    fast = check_speed(fixes, cc.max_trace_speed_mps, cc.refuse_trace_speed_mps)
     odom, dr = read_dead_reckoning(fixes, can, config.odometry)
     cands = find_candidates(
         graph, fixes.x, fixes.y, fixes.radius, config.candidates.k, fixes.finite
     )
     sigma = estimate_sigma(cands, config.emission)
     used = np.flatnonzero(cands.has)
-    notes = []
+    notes = [fast] if fast else []
     if fixes.m and not len(used):
         raise OffMapError(
             f"no fix within {float(fixes.radius.max()):g} m of a road of the graph "
