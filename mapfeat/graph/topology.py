@@ -78,12 +78,25 @@ def _pieces_needed(u: np.ndarray, v: np.ndarray, counts: np.ndarray, canon: np.n
     if cand.size > 1:
         a = np.minimum(u[cand], v[cand])
         b = np.maximum(u[cand], v[cand])
-        # inside a group of parallel roads keep the simplest one whole (fewest vertices)
-        order = np.lexsort((cand, counts[cand], b, a))
-        a, b = a[order], b[order]
-        dup = np.zeros(order.size, dtype=bool)
-        dup[1:] = (a[1:] == a[:-1]) & (b[1:] == b[:-1])
-        need[cand[order[dup]]] = 2
+        # one sort of a hash of the pair finds the candidates (a country: millions of
+        # edges, a few parallel roads); equal hashes are then checked exactly
+        with np.errstate(over="ignore"):
+            h = a.astype(np.uint64) * np.uint64(0x9E3779B97F4A7C15) + b.astype(np.uint64)
+        order = np.argsort(h)
+        hs = h[order]
+        same = hs[1:] == hs[:-1]
+        if same.any():  # rare: sort the groups of parallel roads only
+            member = np.zeros(order.size, dtype=bool)
+            member[1:] |= same
+            member[:-1] |= same
+            sub = order[member]
+            c, a, b = cand[sub], a[sub], b[sub]
+            # inside a group keep the simplest road whole (fewest vertices, then first)
+            o = np.lexsort((c, counts[c], b, a))
+            c, a, b = c[o], a[o], b[o]
+            dup = np.zeros(c.size, dtype=bool)
+            dup[1:] = (a[1:] == a[:-1]) & (b[1:] == b[:-1])
+            need[c[dup]] = 2
     return need, int(loop.sum()), int((need == 2).sum())
 
 
