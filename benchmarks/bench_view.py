@@ -66,6 +66,57 @@ def build_store(work: Path, minutes: float, gps_hz: float) -> tuple[Path, Path, 
     return store, graph, secs
 
 
+def _tree_cpu_s(root_pid: int) -> float:
+    """CPU seconds (user + system) used so far by ``root_pid`` and its descendants."""
+    kids: dict[int, list[int]] = {}
+    stats: dict[int, list[str]] = {}
+    for d in Path("/proc").iterdir():
+        if not d.name.isdigit():
+            continue
+        try:
+            st = (d / "stat").read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        stats[int(d.name)] = st
+        kids.setdefault(int(st[1]), []).append(int(d.name))
+    tick = os.sysconf("SC_CLK_TCK")
+    total, todo = 0.0, [root_pid]
+    while todo:
+        pid = todo.pop()
+        if pid in stats:
+            total += (int(stats[pid][11]) + int(stats[pid][12])) / tick
+        todo.extend(kids.get(pid, []))
+    return total
+
+
+def _browser_pid(profile_hint: str = "playwright") -> int | None:
+    """Pid of the newest Chromium browser process started by this process's playwright."""
+    best = None
+    for d in Path("/proc").iterdir():
+        if not d.name.isdigit():
+            continue
+        try:
+            cmd = (d / "cmdline").read_bytes().split(b"\0")
+        except OSError:
+            continue
+        # /usr/bin/chromium is a wrapper script that execs /usr/lib/chromium/chromium
+        if cmd and cmd[0].endswith(b"/chromium") and not any(a.startswith(b"--type=") for a in cmd):
+            if any(profile_hint.encode() in a for a in cmd) and _descends(int(d.name), os.getpid()):
+                best = max(best or 0, int(d.name))
+    return best
+
+
+def _descends(pid: int, ancestor: int) -> bool:
+    while pid > 1:
+        try:
+            pid = int((Path("/proc") / str(pid) / "stat").read_text().rsplit(")", 1)[1].split()[1])
+        except OSError:
+            return False
+        if pid == ancestor:
+            return True
+    return False
+
+
 def load_times(page: Path, repeat: int) -> list[dict]:
     """Open ``page`` ``repeat`` times, each in a fresh browser; timings in ms."""
     from playwright.sync_api import sync_playwright
@@ -78,19 +129,33 @@ def load_times(page: Path, repeat: int) -> list[dict]:
             errors: list[str] = []
             tab.on("console", lambda m, e=errors: e.append(m.text) if m.type == "error" else None)
             tab.on("pageerror", lambda exc, e=errors: e.append(str(exc)))
+            cdp = tab.context.new_cdp_session(tab)
+            cdp.send("Performance.enable")
+            bpid = _browser_pid()
+            cpu0 = _tree_cpu_s(bpid) if bpid else float("nan")
             t = time.perf_counter()
             tab.goto(page.as_uri())
             tab.wait_for_selector("body[data-ready='1']", timeout=60_000)
             wall = (time.perf_counter() - t) * 1000.0
+            # CPU time of the whole browser (all its processes) for the load: unlike
+            # the wall time, it does not grow when other work shares the machine's cores
+            cpu_ms = ((_tree_cpu_s(bpid) if bpid else float("nan")) - cpu0) * 1000.0
             timing = tab.evaluate("window.mapfeatView.timing")
+            # main-thread busy time of the renderer: far less sensitive to other load
+            metrics = {m["name"]: m["value"] for m in cdp.send("Performance.getMetrics")["metrics"]}
+            busy = {"busy_ms": metrics["TaskDuration"] * 1000.0,
+                    "script_busy_ms": metrics["ScriptDuration"] * 1000.0}  # fmt: skip
             move = tab.evaluate(
                 """() => { const v = window.mapfeatView, P = v.page, n = 20;
+                       if (!v.setCursor) return null;
                        const t0 = performance.now();
                        for (let i = 1; i <= n; i++) v.setCursor(P.t_min + (P.t_max - P.t_min) * i / (n + 1));
                        return (performance.now() - t0) / n; }"""
             )
             browser.close()
-            out.append({"wall_ms": wall, **timing, "cursor_move_ms": move, "errors": errors})
+            out.append(
+                {"wall_ms": wall, "cpu_ms": cpu_ms, **timing, **busy, "cursor_move_ms": move, "errors": errors}
+            )  # fmt: skip
     return out
 
 
@@ -122,7 +187,17 @@ def main(argv: list[str] | None = None) -> int:
     walls = [r["wall_ms"] for r in runs]
     med = {
         k: statistics.median(r[k] for r in runs)
-        for k in ("script", "decoded", "map", "time", "ready", "cursor_move_ms")
+        for k in (
+            "cpu_ms",
+            "script",
+            "decoded",
+            "map",
+            "time",
+            "ready",
+            "busy_ms",
+            "script_busy_ms",
+            "cursor_move_ms",
+        )
     }
     from mapfeat.store import Store
 

@@ -191,6 +191,13 @@ def test_unknown_drive_and_missing_store_are_one_line_errors(site, tmp_path, cap
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and "no such store" in err
     assert not out.exists()  # nothing written
+    mine = tmp_path / "mine"
+    mine.mkdir()
+    (mine / "index.html").write_text("a user's own page")
+    assert main([*base[:-1], str(mine), "--store", str(site["store"])]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "refusing to overwrite" in err
+    assert (mine / "index.html").read_text() == "a user's own page"
 
 
 def test_one_drive_only_and_page_size(site, tmp_path, capsys):

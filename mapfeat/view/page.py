@@ -19,7 +19,6 @@ import json
 import os
 import sys
 import time
-import uuid
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -28,6 +27,7 @@ from urllib.parse import quote
 import numpy as np
 import pandas as pd
 
+from mapfeat._outdir import check_output_dir, read_marker, write_marker
 from mapfeat.errors import InputError, MapfeatError, StoreError
 from mapfeat.view._glue import GLUE_JS
 from mapfeat.view.config import ViewConfig
@@ -117,7 +117,8 @@ def plotly_js_name() -> str:
 
 
 def _atomic_write(path: Path, data: bytes) -> None:
-    tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex}.tmp")
+    # NAME.tmp: the output-folder check knows it as a write of ours cut short
+    tmp = path.with_name(f"{path.name}.tmp")
     try:
         with open(tmp, "wb") as fh:
             fh.write(data)
@@ -365,7 +366,8 @@ def write_view(
     graph
         Graph folder the drives were matched on.
     out
-        Output folder (created; files of earlier runs are replaced one by one).
+        Output folder: new, empty, or written by an earlier ``write_view`` (its files
+        are replaced one by one; pages of drives not named this time stay).
     drives
         Drive ids to write pages for; every id must have GPS in the store.
     config
@@ -384,6 +386,8 @@ def write_view(
         If the store does not exist.
     InputError
         If a requested drive has no GPS in the store.
+    OutputDirError
+        If ``out`` holds anything ``write_view`` did not write.
     """
     from mapfeat.graph import RoadGraph
     from mapfeat.store import Store, open_store
@@ -396,15 +400,20 @@ def write_view(
     missing = [d for d in ids if d not in set(with_gps)]
     if missing:
         raise InputError(f"drive {missing[0]}: not in the store {store} (no gps partition)")
+    out = Path(out)
+    # before any work: only a new or empty folder, or one an earlier `mapfeat view` wrote
+    check_output_dir(out, "view", what="mapfeat view folder")
     g = RoadGraph.load(graph)
     con = open_store(store)
     try:
         summary, errors = store_summary(con)
     finally:
         con.close()
-    out = Path(out)
     (out / "drives").mkdir(parents=True, exist_ok=True)
     js = out / plotly_js_name()
+    earlier = read_marker(out)
+    entries = {"index.html", "drives", js.name, *(earlier["entries"] if earlier else ())}
+    write_marker(out, "view", entries=entries)
     if not js.is_file():
         from plotly.offline import get_plotlyjs
 
