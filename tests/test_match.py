@@ -1696,3 +1696,47 @@ def test_config_from_toml_sets_any_field_and_reaches_the_lineage(tmp_path, graph
         assert rc == 2 and len(lines) == 1 and says in lines[0] and str(toml) in lines[0]
     with pytest.raises(ConfigError, match="unknown parameter 'sigma'"):
         MatchConfig(sigma=3.0)
+
+
+# --------------------------------------------------------------------------- lattice API
+def test_lattice_step_by_step_gives_the_offline_decoding():
+    # the pieces an online (fixed-lag) matcher calls, one fix at a time, reproduce the
+    # offline lattice's Viterbi path on a trace every fix of which is a step
+    from mapfeat.match.hmm import viterbi
+    from mapfeat.match.observe import observe
+
+    g = make_graph(
+        [
+            (0, 0, 1, [(0, 0), (300, 0)], False),
+            (1, 1, 2, [(300, 0), (300, 300)], False),
+            (2, 1, 3, [(300, 0), (600, 0)], False),
+        ]
+    )
+    rng = np.random.default_rng(4)
+    x = np.r_[np.arange(20, 300, 15.0), np.full(15, 300.0)] + rng.normal(0, 3, 34)
+    y = np.r_[np.zeros(19), np.arange(15, 240, 15.0)] + rng.normal(0, 3, 34)
+    cfg = MatchConfig(thin_factor=0.0, stop_radius_factor=0.0, sigma_z=4.0)
+    matcher = Matcher(g, cfg)
+    tr = make_trace(x, y, dt=2.0)
+    obs = observe(g, tr, None, cfg)
+    dec = matcher.lattice.decode(obs)
+    lat = matcher.lattice
+    fx = obs.fixes
+    layers = [lat.layer(fx.x[i], fx.y[i], fx.radius[i]) for i in range(fx.m)]
+    k = max(la.edge.shape[1] for la in layers)
+    emit = np.full((fx.m, k), -np.inf)
+    trans = np.full((fx.m - 1, k, k), -np.inf)
+    for i, la in enumerate(layers):
+        emit[i, : la.edge.shape[1]] = lat.emission(la.dist, obs.sigma, near=True)[0]
+        if i:
+            gc, bound = lat.bounds(fx.x[i] - fx.x[i - 1], fx.y[i] - fx.y[i - 1], 2.0)
+            score, _ = lat.transition(layers[i - 1], la, gc, bound, dec.beta)
+            ka, kb = layers[i - 1].edge.shape[1], la.edge.shape[1]
+            trans[i - 1, :ka, :kb] = score[0]
+    state, seg = viterbi(emit, trans)
+    assert (seg == 0).all()
+    rows = np.arange(fx.m)
+    online = [int(layers[i].edge[0, s]) for i, s in zip(rows, state, strict=True)]
+    assert online == dec.layers.edge[rows, dec.state].tolist()
+    # the route: straight on to node 1, then north
+    assert set(online) == {0, 1}
