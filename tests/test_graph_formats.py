@@ -400,3 +400,67 @@ def test_list_values_given_to_from_tables():
     )
     g = RoadGraph.from_tables(df)
     assert g.edge_highway.tolist() == ["primary", "primary"]
+
+
+@pytest.mark.filterwarnings("ignore:.*(truncated|laundered).*")
+def test_shapefile_of_lines_without_u_v(tmp_path, capsys):
+    # a road layer as GIS departments publish it: lines in a projected CRS, no topology
+    # columns, a separate layer of signal points without ids. Lines meet where their ends
+    # coincide: a T of three lines at C, a fourth line from E crossing nothing
+    gpd = pytest.importorskip("geopandas")
+    import shapely
+
+    a, c, b, d, e = (
+        (500_000, 5_200_000),
+        (500_100, 5_200_000),
+        (500_200, 5_200_000),
+        (500_100, 5_200_100),
+        (500_300, 5_200_000),
+    )
+    roads = gpd.GeoDataFrame(
+        {"STRNAME": ["West", "East", "North", "Far"], "oneway": [False, False, True, False]},
+        geometry=[
+            shapely.LineString([a, c]),
+            shapely.LineString([c, b]),
+            shapely.LineString([c, d]),
+            shapely.LineString([b, e]),
+        ],
+        crs="EPSG:32633",
+    )
+    signals = gpd.GeoDataFrame(
+        {"highway": ["traffic_signals", "traffic_signals"]},
+        geometry=[shapely.Point(c), shapely.Point(500_150, 5_200_050)],
+        crs="EPSG:32633",
+    )
+    roads.to_file(tmp_path / "roads.shp")
+    signals.to_file(tmp_path / "signals.shp")
+    g = import_edges(tmp_path / "roads.shp", nodes=tmp_path / "signals.shp")
+    assert g.n_nodes == 5 and g.n_edges == 7  # three two-way lines, one one-way
+    ic = int(np.flatnonzero(g.node_road_count == 3)[0])  # C: the T
+    x, _ = g.to_xy(*g.node_lonlat[ic])
+    assert g.node_traffic_signals.tolist() == [i == ic for i in range(g.n_nodes)]
+    # C is 100 m east of A, on the zone's central meridian + 100 m
+    lon, lat = g.node_lonlat[ic]
+    from pyproj import Geod
+
+    _, _, dist = Geod(ellps="WGS84").inv(15.0, lat, lon, lat)
+    assert dist == pytest.approx(100.0, abs=0.1)
+    assert g.meta["counts"]["nodes_not_at_a_line_end"] == 1
+    assert (
+        main(
+            [
+                "graph",
+                "--edges",
+                str(tmp_path / "roads.shp"),
+                "--nodes",
+                str(tmp_path / "signals.shp"),
+                "--out",
+                str(tmp_path / "g"),
+                "--quiet",
+            ]
+        )
+        == 0
+    )
+    text = capsys.readouterr().out
+    assert "no u/v columns: line ends at the same point (to 1e-7 deg) are one node; 1 nodes" in text
+    assert "columns not used: STRNAME (edges)" in text

@@ -95,6 +95,15 @@ def run(args: argparse.Namespace) -> int:
             f"  read {c.get('input_rows')} {lay} from {what}{crs}; "
             f"{c.get('reverse_edges_added', 0)} reverse edges added"
         )
+        if src.get("u_v_from_line_ends"):
+            print(
+                "  no u/v columns: line ends at the same point (to 1e-7 deg) are one node"
+                + (
+                    f"; {c['nodes_not_at_a_line_end']} nodes of the nodes file at no line end"
+                    if c.get("nodes_not_at_a_line_end")
+                    else ""
+                )
+            )
         unused = [f"{x} (edges)" for x in src.get("unused_edge_columns") or []]
         unused += [f"{x} (nodes)" for x in src.get("unused_node_columns") or []]
         if unused:

@@ -323,7 +323,10 @@ def _build(df, crs, ndf, ncrs, config, where: str, source: dict, *, graphml, eve
     if ndf is not None:
         if graphml and "x" in ndf.columns:  # x/y are in the graph's CRS; lon/lat extra
             ndf = ndf.drop(columns=[k for k in ("lon", "lat") if k in ndf.columns])
-        ndf, unused_nodes = normalize_nodes(ndf, where if graphml else source["nodes_path"])
+        no_uv = "u" not in df.columns and "v" not in df.columns
+        ndf, unused_nodes = normalize_nodes(
+            ndf, where if graphml else source["nodes_path"], need_id=not no_uv
+        )
         nc = crs_of(ncrs, where)
         if nc is not None:
             if "lon" in ndf.columns:
@@ -332,6 +335,9 @@ def _build(df, crs, ndf, ncrs, config, where: str, source: dict, *, graphml, eve
                 ndf["geometry"] = geoms_to_wgs84(
                     nc, _to_shapely(ndf["geometry"].to_numpy(object), "nodes")
                 )
+    derived = None
+    if "u" not in df.columns and "v" not in df.columns and "geometry" in df.columns and rows:
+        df, ndf, derived = _ends_as_nodes(df, ndf, where)
     flipped = 0
     if osmnx and ndf is not None and rows:
         df, flipped = _orient(df, ndf)
@@ -363,10 +369,60 @@ def _build(df, crs, ndf, ncrs, config, where: str, source: dict, *, graphml, eve
         }
     )
     by_splits = int(g.meta["counts"].get("edges_added_by_splits", 0))
+    if derived is not None:
+        g.meta["source"]["u_v_from_line_ends"] = True
+        g.meta["counts"]["nodes_not_at_a_line_end"] = derived
     g.meta["counts"]["input_rows"] = int(rows)
     g.meta["counts"]["reverse_edges_added"] = int(g.n_edges - rows - by_splits)
     g.meta["counts"]["geometries_reversed"] = int(flipped)
     return g
+
+
+def _ends_as_nodes(df, ndf, where: str):
+    """``u``/``v`` for lines without them: line ends at the same point are one node.
+
+    Points are the same where they agree to 1e-7 degrees (about 1 cm). Ids are 1, 2, ...
+    in the order of the points (lon, then lat). A nodes table is matched by position:
+    its ids are replaced by those of the line end at the same point; nodes at no line
+    end are dropped (counted). Lines that cross without sharing an end stay unconnected.
+    """
+    import shapely
+
+    from mapfeat.graph.roadgraph import _to_shapely
+
+    geoms = _to_shapely(df["geometry"].to_numpy(object), where)
+    types = shapely.get_type_id(geoms)
+    bad = np.flatnonzero(types != 1)
+    if bad.size:
+        what = "no geometry" if geoms[bad[0]] is None else "not a LineString"
+        raise EdgesFileError(f"{where}: row {int(bad[0])}: {what}")
+    ends = np.concatenate(
+        [
+            shapely.get_coordinates(shapely.get_point(geoms, 0)),
+            shapely.get_coordinates(shapely.get_point(geoms, -1)),
+        ]
+    )
+    pts = ends
+    if ndf is not None:
+        if "lon" in ndf.columns:
+            nll = ndf[["lon", "lat"]].to_numpy(float)
+        else:
+            nll = shapely.get_coordinates(_to_shapely(ndf["geometry"].to_numpy(object), "nodes"))
+        pts = np.concatenate([ends, nll])
+    key = np.round(pts * 1e7).astype(np.int64)
+    _, inv = np.unique(key, axis=0, return_inverse=True)
+    ids = inv.ravel().astype(np.int64) + 1
+    n = len(df)
+    df = df.copy()
+    df["u"], df["v"] = ids[:n], ids[n : 2 * n]
+    dropped = 0
+    if ndf is not None:
+        nid = ids[2 * n :]
+        at_end = np.isin(nid, ids[: 2 * n])
+        dropped = int((~at_end).sum())
+        ndf = ndf.loc[at_end].copy()
+        ndf["node_id"] = nid[at_end]
+    return df, ndf, dropped
 
 
 def _orient(df, ndf):

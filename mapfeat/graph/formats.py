@@ -205,7 +205,7 @@ def _node_flags(hw: Any, cr: Any) -> int:
     return f
 
 
-def normalize_nodes(ndf, source: str):
+def normalize_nodes(ndf, source: str, need_id: bool = True):
     """Map a nodes table (ours or osmnx's) onto ``node_id``, ``lon``, ``lat`` and tags.
 
     Parameters
@@ -216,6 +216,9 @@ def normalize_nodes(ndf, source: str):
         (``traffic_signals``, ``crossing``, ``give_way``, ``stop``) and ``crossing``.
     source
         Name for messages.
+    need_id
+        False where the edges have no ``u``/``v`` (nodes are then matched by position):
+        a table without ids gets ``node_id`` −1.
 
     Returns
     -------
@@ -228,9 +231,10 @@ def normalize_nodes(ndf, source: str):
     import pandas as pd
 
     idcol = next((c for c in ("node_id", "osmid") if c in ndf.columns), None)
-    if idcol is None:
+    if idcol is None and need_id:
         raise EdgesFileError(f"{source}: nodes need a 'node_id' (or osmnx 'osmid') column")
-    out = pd.DataFrame({"node_id": ndf[idcol].to_numpy()})
+    ids = ndf[idcol].to_numpy() if idcol else np.full(len(ndf), -1, dtype=np.int64)
+    out = pd.DataFrame({"node_id": ids})
     used = {idcol}
     # the geometry is in the layer's CRS for sure; x/y of an osmnx GeoDataFrame stay
     # lon/lat after a to_crs, so they come second
