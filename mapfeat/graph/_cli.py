@@ -6,7 +6,7 @@ import argparse
 
 __all__ = ["HELP", "add_arguments", "run"]
 
-HELP = "build a road graph from OpenStreetMap (--osm) or an edges file (--edges)"
+HELP = "build a road graph from OpenStreetMap (--osm), an edges file (--edges) or osmnx GraphML (--graphml)"
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
