@@ -7,6 +7,9 @@ Run from the repository root::
 
     .venv/bin/python benchmarks/bench_match.py            # everything (~2-4 min)
     .venv/bin/python benchmarks/bench_match.py --quick    # 8 tracks, no thinning/sim
+    .venv/bin/python benchmarks/bench_match.py --snapshot /tmp/new --compare /tmp/old
+        # the matched outputs of simulated drives and Kubička tracks, saved to a folder
+        # and compared with an earlier snapshot (identical to 1e-9): a refactor's check
 
 Writes ``benchmarks/results/match.md`` and ``benchmarks/results/match.json``. Timings
 are wall-clock seconds of ``Matcher.match`` only (graph building excluded), one process,
@@ -276,10 +279,99 @@ def bench_leuven(names, max_fixes=200):
     return {"tracks": rows, "ratio_median": float((df["ours_pts_s"] / df["leuven_pts_s"]).median())}
 
 
+def snapshot(out: Path) -> dict:
+    """Match the simulator's seed-7 town (3 drives x 8 min at 1 and 10 Hz; GPS only,
+    with the CAN, with the CAN 0.5 s late, without odometry) and the Kubička tracks (1 Hz,
+    and the first 8 thinned to every 10th fix); save every result to ``out/res.pkl``."""
+    import pickle
+    import tempfile
+
+    from mapfeat.graph import build_graph
+    from mapfeat.io import read_can, read_gps
+    from mapfeat.simulate import SimConfig, simulate
+
+    res = {}
+    with tempfile.TemporaryDirectory() as tmp:
+        for hz in (1.0, 10.0):
+            d = Path(tmp) / f"{hz:g}"
+            simulate(str(d), SimConfig(minutes=8.0, drives=3, frames=False, seed=7, gps_hz=hz))
+            g = build_graph(d / "town.osm")
+            for cname, cfg in (("default", MatchConfig()), ("noodo", MatchConfig(odometry=False))):
+                m = Matcher(g, cfg)
+                for drv in sorted(os.listdir(d / "drives")):
+                    df, _ = read_gps(d / "drives" / drv / "gps.csv")
+                    can = read_can(d / "drives" / drv / "can.csv")[0]
+                    late = can.assign(
+                        ts=pd.to_datetime(can["ts"], utc=True) + pd.Timedelta(seconds=0.5)
+                    )
+                    for cn, c in (("gps", None), ("can", can), ("canlag", late)):
+                        if cname == "noodo" and cn != "gps":
+                            continue
+                        r = m.match(df, c)
+                        stats = {k: v for k, v in r.stats.items() if not k.endswith("_s")}
+                        res[f"sim{hz:g}/{drv}/{cname}/{cn}"] = (r.matched, r.route, stats)
+    names = sorted(p.name for p in KUB.iterdir() if p.is_dir()) if KUB.is_dir() else []
+    for name in names:
+        tr, g = _load(name)
+        m = Matcher(g, MatchConfig())
+        for key, trace in ((f"kub/{name}", tr.trace), (f"kub10/{name}", tr.trace.iloc[::10])):
+            if key.startswith("kub10") and name not in names[:8]:
+                continue
+            r = m.match(trace.reset_index(drop=True))
+            stats = {k: v for k, v in r.stats.items() if not k.endswith("_s")}
+            res[key] = (r.matched, r.route, stats)
+    out.mkdir(parents=True, exist_ok=True)
+    with open(out / "res.pkl", "wb") as fh:
+        pickle.dump(res, fh)
+    return res
+
+
+def compare(res: dict, ref_dir: Path) -> int:
+    """Differences between ``res`` and the snapshot in ``ref_dir`` (printed; counted)."""
+    import pickle
+
+    with open(ref_dir / "res.pkl", "rb") as fh:
+        ref = pickle.load(fh)
+    bad = 0
+    for k, (m0, r0, s0) in ref.items():
+        if k not in res:
+            print("missing", k)
+            bad += 1
+            continue
+        m1, r1, s1 = res[k]
+        for col in m0.columns:
+            a, b = m0[col], m1[col] if col in m1 else None
+            if b is None:
+                ok = False
+            elif a.dtype.kind == "f":
+                ok = np.allclose(a.to_numpy(), b.to_numpy(), rtol=0, atol=1e-9, equal_nan=True)
+            else:
+                ok = a.equals(b)
+            if not ok:
+                print("differs", k, "matched", col)
+                bad += 1
+        if not r0.equals(r1):
+            print("differs", k, "route")
+            bad += 1
+        for sk, sv in s0.items():
+            if sk in s1 and sv != s1[sk]:
+                both_nan = isinstance(sv, float) and np.isnan(sv) and np.isnan(s1[sk])
+                if not both_nan and not (isinstance(sv, float) and abs(sv - s1[sk]) < 1e-9):
+                    print("differs", k, "stat", sk, sv, s1[sk])
+                    bad += 1
+    print(f"compared {len(ref)} cases: " + ("identical" if not bad else f"{bad} differences"))
+    return bad
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="8 tracks, no thinning or simulator")
+    ap.add_argument("--snapshot", metavar="DIR", help="save matched outputs to DIR, nothing else")
+    ap.add_argument("--compare", metavar="REF", help="with --snapshot: compare with REF")
     args = ap.parse_args(argv)
+    if args.snapshot:
+        res = snapshot(Path(args.snapshot))
+        return 1 if args.compare and compare(res, Path(args.compare)) else 0
     if not KUB.is_dir():
         print(f"shared data not found at {KUB}", file=sys.stderr)
         return 2
