@@ -13,6 +13,7 @@ Layout of ``OUT``: ``sim/`` (simulator output), ``graph/``, ``store/``,
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 import time
 from dataclasses import dataclass
@@ -76,7 +77,7 @@ DEMO_SIZE = DemoSize(
 # a few simulated minutes, small frames, a handful of optimisation steps.
 QUICK_SIZE = DemoSize(drives=5, minutes=0.6, image_width=64, image_height=32, train_overrides=())
 # what a demo writes into OUT: only these (and its marker) are cleared by a re-run
-_DEMO_ENTRIES = ("sim", "graph", "store", "runs", "report")
+_DEMO_ENTRIES = ("sim", "graph", "store", "runs", "report", "view")
 
 
 class _Stages:
@@ -159,7 +160,7 @@ def run_demo(out: str | Path = "mapfeat-demo", quick: bool = False) -> Path:
     # before any work: refuses the cwd, home, / and any folder not provably an earlier demo
     claim_output_dir(out, "demo", entries=_DEMO_ENTRIES, what="mapfeat demo folder")
     sim, graph, store, runs, report = (out / n for n in ("sim", "graph", "store", "runs", "report"))
-    st = _Stages(6 + len(configs))
+    st = _Stages(7 + len(configs))
     st.run(
         f"simulate {size.drives} drives x {size.minutes:g} min",
         simulate,
@@ -193,8 +194,13 @@ def run_demo(out: str | Path = "mapfeat-demo", quick: bool = False) -> Path:
         compare=tuple(run_dirs[1:]),
         pid_reference=run_dirs[-1],
     )
+    # the viewer: one page per held-out test drive, and the store index
+    test_ids = json.loads((run_dirs[0] / "split.json").read_text())["test"]
+    view = ["view", "--store", str(store), "--graph", str(graph), "--out", str(out / "view")]
+    st.run("view", _cli, view + (["--drive", *test_ids] if test_ids else []))
     print(
-        f"mapfeat demo: done in {time.perf_counter() - st.t0:.0f} s; report: {report / 'report.md'}",
+        f"mapfeat demo: done in {time.perf_counter() - st.t0:.0f} s; report: {report / 'report.md'}"
+        f"; viewer: {out / 'view' / 'index.html'}",
         file=sys.stderr,
     )
     return report
@@ -212,4 +218,5 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     report = run_demo(args.out, quick=args.quick)
     print(report / "report.md")
+    print(Path(args.out) / "view" / "index.html")
     return 0

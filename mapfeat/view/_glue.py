@@ -19,11 +19,17 @@ GLUE_JS = r"""
   var P = JSON.parse(document.getElementById("mapfeat-data").textContent);
   var TYPES = {f4: Float32Array, f8: Float64Array, i4: Int32Array, i2: Int16Array,
                u1: Uint8Array};
+  // {dtype, bdata} as plotly encodes arrays; "add": an offset (times as integer ms
+  // after the drive's start); "nan": the integer that stands for NULL
   function decode(o) {
     if (!o || o.bdata === undefined) return o;
     var s = atob(o.bdata), b = new Uint8Array(s.length);
     for (var i = 0; i < s.length; i++) b[i] = s.charCodeAt(i);
-    return new TYPES[o.dtype](b.buffer);
+    var a = new TYPES[o.dtype](b.buffer);
+    if (o.add === undefined && o.nan === undefined) return a;
+    var f = new Float64Array(a.length), add = o.add || 0;
+    for (var j = 0; j < a.length; j++) f[j] = a[j] === o.nan ? NaN : a[j] + add;
+    return f;
   }
   var S = {};
   Object.keys(P.series).forEach(function (k) { S[k] = decode(P.series[k]); });

@@ -136,19 +136,36 @@ def _b64(a, dtype: str) -> dict:
     return {"dtype": dtype, "bdata": base64.b64encode(arr.tobytes()).decode("ascii")}
 
 
+def _times(t: np.ndarray, t0: float) -> dict:
+    """Epoch-ms times as int32 ms after ``t0`` where that is exact (half the bytes)."""
+    rel = np.asarray(t, np.float64) - t0
+    if len(rel) and (np.any(rel != np.round(rel)) or rel.max() >= 2**31 or rel.min() < -(2**31)):
+        return _b64(t, "f8")
+    return {**_b64(rel, "i4"), "add": t0}
+
+
+def _ids(v: np.ndarray) -> dict:
+    """Edge ids (NaN = NULL) as int32 with -1 for NULL where they fit, else float64."""
+    ok = np.isfinite(v)
+    if ok.any() and (v[ok].min() < 0 or v[ok].max() >= 2**31):
+        return _b64(v, "f8")
+    return {**_b64(np.where(ok, v, -1), "i4"), "nan": -1}
+
+
 def _series(d: DriveData) -> tuple[dict, list]:
+    t0 = float(d.fix_t[0]) if len(d.fix_t) else 0.0
     s = {
-        "fix_t": _b64(d.fix_t, "f8"),
-        "grid_t": _b64(d.grid_t, "f8"),
+        "fix_t": _times(d.fix_t, t0),
+        "grid_t": _times(d.grid_t, t0),
         "car_x": _b64(d.car_x if d.extracted else d.fix_x, "f4"),
         "car_y": _b64(d.car_y if d.extracted else d.fix_y, "f4"),
-        "can_t": _b64(d.can_t, "f8"),
+        "can_t": _times(d.can_t, t0),
         "can:steering_deg": _b64(d.can_steering, "f4"),
         "can:speed_kmh": _b64(d.can_speed, "f4"),
     }
     for col, v in d.features.items():
-        if col != "other_roads_heading_deg":  # edge ids need float64 to stay exact
-            s[f"f:{col}"] = _b64(v, "f8" if col == "edge_id" else "f4")
+        if col != "other_roads_heading_deg":
+            s[f"f:{col}"] = _ids(v) if col == "edge_id" else _b64(v, "f4")
     # other roads: each distinct list once (they change only at intersections)
     lists = d.features["other_roads_heading_deg"]
     uniq: dict[str, int] = {}
@@ -324,7 +341,7 @@ def index_page(store_label: str, summary: pd.DataFrame, errors: pd.DataFrame, li
     return f"""<!doctype html>
 <html lang="en"><head><meta charset="utf-8"><title>mapfeat view · {html.escape(store_label)}</title>
 <link rel="icon" href="data:,"><style>{_CSS}</style></head><body>
-<h1>Store {html.escape(store_label)}</h1>
+<h1>Store <code>{html.escape(store_label)}</code></h1>
 <p class="meta">{len(summary)} drives · written {made} by <code>mapfeat view</code>.
 Length is along the matched route on the feature grid; coverage is the share of GPS fixes
 matched; scenario columns count 0.1 s steps of the store's scenario views
