@@ -501,4 +501,4 @@ def test_sweep_adds_the_hash_to_an_older_sidecar(tmp_path):
     older = {k: v for k, v in json.loads(full).items() if k != "content"}
     side.write_text(json.dumps(older, sort_keys=True, indent=1) + "\n")  # as written before
     store.sweep_temp("gps", "d")
-    assert side.read_text() == full
+    assert "content" in json.loads(side.read_text()) and side.read_text() == full
