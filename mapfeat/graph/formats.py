@@ -111,10 +111,18 @@ def _any_true(value: Any) -> Any:
 
 
 def _map(col, fn):
+    """``fn`` of every value, computed once per distinct value where they are hashable."""
     import pandas as pd
 
-    vals = col.to_numpy(dtype=object)
-    return pd.Series([fn(v) for v in vals], index=col.index, dtype=object)
+    try:
+        codes, uniq = pd.factorize(col, use_na_sentinel=True)
+    except TypeError:  # list values (GeoJSON arrays): one by one
+        vals = col.to_numpy(dtype=object)
+        return pd.Series([fn(v) for v in vals], index=col.index, dtype=object)
+    table = np.empty(len(uniq) + 1, dtype=object)
+    table[:-1] = [fn(x) for x in np.asarray(uniq, dtype=object)]
+    table[-1] = fn(None)
+    return pd.Series(table[np.where(codes < 0, len(uniq), codes)], index=col.index, dtype=object)
 
 
 def _has_lists(col) -> bool:
@@ -122,7 +130,11 @@ def _has_lists(col) -> bool:
 
     if pd.api.types.is_numeric_dtype(col) or pd.api.types.is_bool_dtype(col):
         return False  # object, or pandas 3's str: look at the values
-    return any(as_list(v) is not None for v in col.to_numpy(dtype=object))
+    try:
+        vals = pd.unique(col)
+    except TypeError:  # unhashable: lists
+        return True
+    return any(as_list(v) is not None for v in np.asarray(vals, dtype=object))
 
 
 # ------------------------------------------------------------------ column mapping
@@ -412,6 +424,39 @@ def _typed(text: str | None, kind: str) -> Any:
     return text
 
 
+_XML_HEAD = 1 << 16
+
+
+def _check_xml_head(path: Path) -> None:
+    """Refuse XML with a DOCTYPE or entity declaration before parsing it.
+
+    A DOCTYPE can only stand before the root element, so the head of the file (past the
+    XML declaration and comments) shows it; entity expansion attacks need one.
+    """
+    import re
+
+    try:
+        with open(path, "rb") as fh:
+            head = fh.read(_XML_HEAD)
+    except OSError as exc:
+        raise EdgesFileError(f"{path}: cannot read ({_one_line(exc)})") from None
+    if b"<!DOCTYPE" in head.upper() or b"<!ENTITY" in head.upper():
+        raise EdgesFileError(
+            f"{path}: XML with a DOCTYPE or entity declaration is refused (unsafe)"
+        )
+    body = re.sub(rb"<\?.*?\?>|<!--.*?-->", b"", head, flags=re.DOTALL).lstrip(
+        b"\xef\xbb\xbf \t\r\n"
+    )
+    if body.startswith(b"<!--") or not body:
+        raise EdgesFileError(
+            f"{path}: no root element in the first {_XML_HEAD // 1024} KiB (comment too long?)"
+        )
+    m = re.match(rb"<([A-Za-z_][\w.:-]*)", body)
+    root = m.group(1).decode(errors="replace") if m else "?"
+    if root.split(":")[-1] != "graphml":
+        raise EdgesFileError(f"{path}: not GraphML (root element <{root}>)")
+
+
 def read_graphml(path: Path):
     """Edges and nodes of a GraphML file (osmnx ``save_graphml`` layout).
 
@@ -438,97 +483,120 @@ def read_graphml(path: Path):
         Missing, unsafe (DOCTYPE/entities), malformed or non-GraphML file; a node id that
         is not an integer; an edge naming a node the file lacks.
     """
+    import xml.etree.ElementTree as ET
+
     import pandas as pd
-    import shapely
-    from defusedxml import DefusedXmlException
-    from defusedxml.ElementTree import ParseError, parse
 
     if not path.is_file():
         raise EdgesFileError(f"{path}: no such file")
+    _check_xml_head(path)
+    keys: dict[str, tuple[str, str, str, Any]] = {}
+    graph: dict[str, Any] = {}
+    node_rows: list[dict] = []
+    edge_rows: list[dict] = []
+    defaults: dict[str, dict] = {}
+
+    def dflt(what: str) -> dict:
+        if what not in defaults:  # every <key> precedes the graph's elements
+            defaults[what] = {
+                n: d for f, n, _, d in keys.values() if f in (what, "all") and d is not None
+            }
+        return defaults[what]
+
     try:
-        root = parse(str(path), forbid_dtd=True).getroot()
-    except DefusedXmlException:
-        raise EdgesFileError(
-            f"{path}: XML with a DOCTYPE or entity declaration is refused (unsafe)"
-        ) from None
-    except ParseError as exc:
+        # the C parser, element by element as each ends (a city's GraphML: 100 MB+)
+        for _, el in ET.iterparse(str(path), events=("end",)):
+            tag = el.tag.rpartition("}")[2]
+            if tag == "edge":
+                row = _graphml_data(el, keys, dflt("edge"))
+                row["u"] = _graphml_id(el.get("source"), path, "edge source")
+                row["v"] = _graphml_id(el.get("target"), path, "edge target")
+                row["key"] = el.get("id")
+                edge_rows.append(row)
+                el.clear()
+            elif tag == "node":
+                row = _graphml_data(el, keys, dflt("node"))
+                row["node_id"] = _graphml_id(el.get("id"), path, "node")
+                node_rows.append(row)
+                el.clear()
+            elif tag == "key":
+                kind = el.get("attr.type", "string")
+                d = next((c for c in el if c.tag.rpartition("}")[2] == "default"), None)
+                keys[el.get("id")] = (
+                    el.get("for", "all"),
+                    el.get("attr.name", el.get("id")),
+                    kind,
+                    None if d is None else _typed(d.text, kind),
+                )
+            elif tag == "graph" and "directed" not in graph:
+                graph.update(_graphml_data(el, keys, dflt("graph")))
+                graph["directed"] = el.get("edgedefault", "directed") == "directed"
+                el.clear()
+    except ET.ParseError as exc:
         raise EdgesFileError(f"{path}: not well-formed XML ({_one_line(exc)})") from None
     except OSError as exc:
         raise EdgesFileError(f"{path}: cannot read ({_one_line(exc)})") from None
-    ns = _GRAPHML_NS if root.tag.startswith(_GRAPHML_NS) else ""
-    if root.tag != f"{ns}graphml":
-        raise EdgesFileError(f"{path}: not GraphML (root element <{root.tag.split('}')[-1]}>)")
-    keys: dict[str, tuple[str, str, str, Any]] = {}
-    for k in root.iter(f"{ns}key"):
-        kind = k.get("attr.type", "string")
-        d = k.find(f"{ns}default")
-        keys[k.get("id")] = (
-            k.get("for", "all"),
-            k.get("attr.name", k.get("id")),
-            kind,
-            None if d is None else _typed(d.text, kind),
-        )
-    g = root.find(f"{ns}graph")
-    if g is None:
+    if "directed" not in graph:
         raise EdgesFileError(f"{path}: GraphML without a <graph>")
-
-    def attrs(el, what: str) -> dict:
-        out = {
-            name: dflt
-            for f, name, _, dflt in keys.values()
-            if f in (what, "all") and dflt is not None
-        }
-        for d in el.findall(f"{ns}data"):
-            spec = keys.get(d.get("key"))
-            name, kind = (spec[1], spec[2]) if spec else (d.get("key"), "string")
-            out[name] = _typed(d.text, kind)
-        return out
-
-    graph = attrs(g, "graph")
-    graph["directed"] = g.get("edgedefault", "directed") == "directed"
-    node_rows, edge_rows = [], []
-    for el in g:
-        if el.tag == f"{ns}node":
-            row = attrs(el, "node")
-            row["node_id"] = _graphml_id(el.get("id"), path, "node")
-            node_rows.append(row)
-        elif el.tag == f"{ns}edge":
-            row = attrs(el, "edge")
-            row["u"] = _graphml_id(el.get("source"), path, "edge source")
-            row["v"] = _graphml_id(el.get("target"), path, "edge target")
-            row["key"] = el.get("id")
-            if el.get("directed") is not None:
-                row["_directed"] = el.get("directed") == "true"
-            edge_rows.append(row)
     nodes = pd.DataFrame(node_rows)
     edges = pd.DataFrame(edge_rows)
     if not len(edges):
         return edges, nodes, graph
+    edges["geometry"] = _graphml_geometry(path, edges, nodes)
+    return edges, nodes, graph
+
+
+def _graphml_data(el, keys: dict, defaults: dict) -> dict:
+    """The ``<data>`` children of an element, by attribute name, over the key defaults."""
+    out = dict(defaults)
+    for d in el:
+        if d.tag.rpartition("}")[2] != "data":
+            continue
+        spec = keys.get(d.get("key"))
+        name, kind = (spec[1], spec[2]) if spec else (d.get("key"), "string")
+        out[name] = _typed(d.text, kind)
+    return out
+
+
+def _graphml_geometry(path: Path, edges, nodes) -> np.ndarray:
+    """WKT where an edge has one, else the straight line between its nodes (osmnx)."""
+    import shapely
+
     if not len(nodes) or "x" not in nodes.columns or "y" not in nodes.columns:
         raise EdgesFileError(f"{path}: GraphML nodes need x and y attributes (osmnx layout)")
     try:
-        nx_ = nodes["x"].astype(float).to_numpy()
-        ny_ = nodes["y"].astype(float).to_numpy()
+        xy = np.column_stack([nodes["x"].to_numpy(dtype=float), nodes["y"].to_numpy(dtype=float)])
     except (TypeError, ValueError):
         raise EdgesFileError(f"{path}: node x/y must be numbers") from None
-    pos = {int(i): (x, y) for i, x, y in zip(nodes["node_id"], nx_, ny_, strict=True)}
-    geoms = []
+    ids = nodes["node_id"].to_numpy(dtype=np.int64)
+    order = np.argsort(ids)
+    sid = ids[order]
+    u = edges["u"].to_numpy(dtype=np.int64)
+    v = edges["v"].to_numpy(dtype=np.int64)
+    pu = np.clip(np.searchsorted(sid, u), 0, sid.size - 1)
+    pv = np.clip(np.searchsorted(sid, v), 0, sid.size - 1)
+    bad = np.flatnonzero((sid[pu] != u) | (sid[pv] != v))
+    if bad.size:
+        i = int(bad[0])
+        raise EdgesFileError(f"{path}: edge {i} ({u[i]} -> {v[i]}) names a node the file lacks")
+    n = len(edges)
+    geoms = np.empty(n, dtype=object)
     wkt = edges["geometry"].to_numpy(dtype=object) if "geometry" in edges.columns else None
-    for i, (a, b) in enumerate(zip(edges["u"], edges["v"], strict=True)):
-        if a not in pos or b not in pos:
-            raise EdgesFileError(f"{path}: edge {i} ({a} -> {b}) names a node the file lacks")
-        w = None if wkt is None else wkt[i]
-        if isinstance(w, str) and w.strip():
-            try:
-                geoms.append(shapely.from_wkt(w))
-            except shapely.errors.GEOSException as exc:
-                raise EdgesFileError(
-                    f"{path}: edge {i}: bad geometry WKT ({_one_line(exc)})"
-                ) from None
-        else:  # osmnx leaves straight edges without geometry: node to node
-            geoms.append(shapely.LineString([pos[a], pos[b]]))
-    edges["geometry"] = np.asarray(geoms, dtype=object)
-    return edges, nodes, graph
+    has = np.zeros(n, dtype=bool)
+    if wkt is not None:
+        has = np.array([isinstance(w, str) and bool(w.strip()) for w in wkt], dtype=bool)
+    if has.any():
+        try:
+            geoms[has] = shapely.from_wkt(wkt[has])
+        except shapely.errors.GEOSException as exc:
+            raise EdgesFileError(
+                f"{path}: an edge has bad geometry WKT ({_one_line(exc)})"
+            ) from None
+    straight = np.flatnonzero(~has)  # osmnx leaves straight edges without geometry
+    if straight.size:
+        pts = np.stack([xy[order[pu[straight]]], xy[order[pv[straight]]]], axis=1)
+        geoms[straight] = shapely.linestrings(pts)
+    return geoms
 
 
 def _graphml_id(text: str | None, path: Path, what: str) -> int:
