@@ -260,6 +260,7 @@ def test_projected_graphml_is_reprojected(tmp_path, capsys):
         ("<osm/>", "not GraphML"),
         ("<graphml", "not well-formed XML"),
         ('<!DOCTYPE x [<!ENTITY a "b">]><graphml/>', "DOCTYPE"),
+        ("<!--" + "x" * 70_000 + '--><!DOCTYPE x [<!ENTITY a "b">]><graphml/>', "no root element"),
         (
             '<graphml xmlns="http://graphml.graphdrawing.org/xmlns"><graph edgedefault="directed">'
             '<node id="1"/><node id="2"/><edge source="1" target="2"/></graph></graphml>',
