@@ -183,7 +183,17 @@ def main(argv: list[str] | None = None) -> int:
     write_s = time.perf_counter() - t
     ((drive, page),) = res.pages.items()
     size = os.path.getsize(page)
-    runs = load_times(page, a.repeat)
+    # the floor: a page that loads plotly.js and draws nothing, in the same conditions
+    floor = a.work / "plotly_only.html"
+    floor.write_text(
+        f'<!doctype html><html><head><script src="view/{res.plotly_js.name}"></script></head>'
+        "<body><p>plotly.js only</p><script>window.mapfeatView = {timing: "
+        '{script: performance.now()}}; document.body.dataset.ready = "1";</script></body></html>'
+    )
+    runs, floor_runs = [], []
+    for _ in range(a.repeat):  # interleaved, so both see the same machine load
+        runs += load_times(page, 1)
+        floor_runs += load_times(floor, 1)
     walls = [r["wall_ms"] for r in runs]
     med = {
         k: statistics.median(r[k] for r in runs)
@@ -216,6 +226,9 @@ def main(argv: list[str] | None = None) -> int:
         "load_wall_ms": [round(w) for w in walls],
         "load_median_ms": round(statistics.median(walls)),
         "median_split_ms": {k: round(v, 1) for k, v in med.items()},
+        "plotly_only_wall_ms": [round(r["wall_ms"]) for r in floor_runs],
+        "plotly_only_cpu_ms": [round(r["cpu_ms"]) for r in floor_runs],
+        "page_cpu_ms": [round(r["cpu_ms"]) for r in runs],
         "console_errors": sorted({e for r in runs for e in r["errors"]}),
         "machine": f"{os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.1f}",
     }
@@ -224,15 +237,55 @@ def main(argv: list[str] | None = None) -> int:
         f"bench_view: {a.minutes:g} min drive: page {size / 1e6:.2f} MB "
         f"(+ {result['plotly_js_bytes'] / 1e6:.1f} MB plotly.js shared); load "
         f"median {result['load_median_ms']} ms over {a.repeat} fresh browsers "
-        f"({min(walls):.0f}-{max(walls):.0f} ms); cursor move {med['cursor_move_ms']:.1f} ms"
+        f"({min(walls):.0f}-{max(walls):.0f} ms; plotly.js alone median "
+        f"{statistics.median(result['plotly_only_wall_ms'])} ms); browser CPU median "
+        f"{med['cpu_ms']:.0f} ms (plotly.js alone "
+        f"{statistics.median(result['plotly_only_cpu_ms'])} ms); cursor move "
+        f"{med['cursor_move_ms']:.1f} ms; {result['machine']}"
     )
     if not a.no_write:
-        (ROOT / "benchmarks" / "results" / "view.json").write_text(
-            json.dumps(result, indent=2) + "\n"
-        )
+        out = ROOT / "benchmarks" / "results"
+        (out / "view.json").write_text(json.dumps(result, indent=2) + "\n")
+        (out / "view.md").write_text(_report(result, a))
     if tmp is not None:
         tmp.cleanup()
     return 0
+
+
+def _report(r: dict, a: argparse.Namespace) -> str:
+    """benchmarks/results/view.md from one run's result."""
+    sp = r["median_split_ms"]
+    med = statistics.median
+    rows = r["rows"]
+    walls = ", ".join(f"{w:,}" for w in r["load_wall_ms"])
+    floor = ", ".join(f"{w:,}" for w in r["plotly_only_wall_ms"])
+    return f"""# view benchmark
+
+`.venv/bin/python benchmarks/bench_view.py --minutes {a.minutes:g} --gps-hz {a.gps_hz:g} \
+--repeat {a.repeat}` (headless Chromium `/usr/bin/chromium` through playwright, a fresh
+browser for every load, viewport 1400 x 1000; the drive page and a page that only loads
+plotly.js, interleaved).
+
+Noisy: {r["machine"]} at the end; the machine is shared and its load changes the wall
+times by 2-3x from one run to the next. The CPU time (user + system of every browser
+process, from navigation to the page's ready mark) moves less with the load.
+
+Drive: one simulated drive of {a.minutes:g} min through simulate, graph, ingest, match,
+extract: {rows["gps"]:,} GPS fixes, {rows["can"]:,} CAN samples, {rows["features"]:,}
+feature steps, {rows["frames"]:,} frames in the store ({r["frames_shown"]} on the page),
+{rows["route"]} route edges.
+
+| what | figure |
+|---|---|
+| drive page | {r["page_bytes"] / 1e6:.2f} MB (+ {r["plotly_js_bytes"] / 1e6:.1f} MB plotly.js, shared by all pages) |
+| `write_view` for the drive (read, lay out, encode, write) | {r["write_view_s"]:.1f} s |
+| load to ready, wall, median (all runs) | {r["load_median_ms"]:,} ms ({walls}) |
+| the plotly.js-only page, wall, median (all runs) | {med(r["plotly_only_wall_ms"]):,} ms ({floor}) |
+| browser CPU for the load, median | {sp["cpu_ms"]:,.0f} ms (plotly.js-only page: {med(r["plotly_only_cpu_ms"]):,} ms) |
+| wall time split (median, ms from navigation): plotly.js loaded and page parsed / data decoded / map drawn / time panels drawn / ready | {sp["script"]:,.0f} / {sp["decoded"]:,.0f} / {sp["map"]:,.0f} / {sp["time"]:,.0f} / {sp["ready"]:,.0f} |
+| one cursor move (read-out, car, cursor line, frame) | {sp["cursor_move_ms"]:.1f} ms |
+| console errors | {len(r["console_errors"])} |
+"""
 
 
 def load_frames_meta(page: Path) -> list:

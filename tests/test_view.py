@@ -33,6 +33,7 @@ ARGS = [
     "--disable-sync",
 ]
 EDITED = "00000042"  # a numeric-looking id must stay a string in file names and links
+GPS_ONLY = "drive_gps_only"
 ERROR_REASON = "gps.csv: row 3: lat 123.4 out of range [-90, 90]"
 
 
@@ -56,6 +57,8 @@ def site(tmp_path_factory):
     ):
         assert main(argv) == 0, argv
     _edited_copy(Store(store), "drive_000", EDITED)
+    gps = Store(store).read("gps", "drive_000").drop(columns="drive_id")
+    Store(store).write("gps", GPS_ONLY, gps, {"fingerprint": "t"})  # ingested, not matched
     Store(store).record_error("ingest", "drive_bad", ERROR_REASON)
     return {"root": root, "store": store, "graph": graph, "out": root / "view"}
 
@@ -146,6 +149,7 @@ def test_cli_writes_self_contained_pages_and_index(site, written, capsys):
     assert sorted(p.name for p in (out / "drives").iterdir()) == [
         f"{EDITED}.html",
         "drive_000.html",
+        f"{GPS_ONLY}.html",
     ]
 
 
@@ -157,7 +161,8 @@ def test_index_lists_drives_with_figures_from_the_store(site, written):
         cells = [re.sub(r"<[^>]+>", "", c) for c in re.findall(r"<td[^>]*>(.*?)</td>", tr)]
         if cells:
             rows[cells[0]] = cells
-    assert set(rows) == {"drive_000", EDITED, "drive_bad"}
+    assert set(rows) == {"drive_000", EDITED, "drive_bad", GPS_ONLY}
+    assert rows[GPS_ONLY][3] == "–" and rows[GPS_ONLY][5] == "–"  # not matched, no features
     assert f'href="drives/{EDITED}.html"' in text and 'href="drives/drive_bad' not in text
     for d in ("drive_000", EDITED):
         gps, m, f = st.read("gps", d), st.read("matched", d), st.read("features", d)
@@ -259,6 +264,19 @@ def test_drive_page_draws_every_fix_and_route_edge(site, written, browser, tmp_p
             assert shot.stat().st_size > 50_000
             print(f"screenshot: {shot}")
         tab.close()
+
+
+def test_a_drive_not_yet_matched_shows_its_fixes(site, written, browser):
+    tab = _ready(_open(browser, _page(site, GPS_ONLY)))
+    drawn = tab.evaluate(DRAWN)
+    assert drawn["GPS fix (not matched)"]["points"] == len(
+        Store(site["store"]).read("gps", GPS_ONLY)
+    )
+    assert drawn.get("matched route", {"pieces": 0})["pieces"] == 0
+    assert tab.locator('[id="v-f:dist_intersection_m"]').inner_text() == "NULL"
+    assert "not matched yet" in tab.inner_text("header")
+    assert tab.errors == []
+    tab.close()
 
 
 def test_cursor_shows_the_store_values_at_that_time(site, written, browser):
