@@ -656,7 +656,10 @@ def clock_fit_rms(
     ok = (g % 2 == 0) & np.isfinite(s)
     if ok.sum() < 30:
         return float("inf"), int(ok.sum())
-    _, grp = np.unique(np.column_stack([np.asarray(piece)[ok], g[ok]]), axis=0, return_inverse=True)
+    # one-dimensional keys (same groups, same order): np.unique over rows is slow
+    gk = g[ok].astype(np.int64)
+    pk = np.asarray(piece, dtype=np.int64)[ok]
+    _, grp = np.unique(pk * (int(gk.max()) + 1) + gk, return_inverse=True)
     grp = grp.ravel()
     ng = int(grp.max()) + 1
     x = np.interp(tt[ok], odometer.t, odometer.odo)
@@ -668,9 +671,9 @@ def clock_fit_rms(
     with np.errstate(divide="ignore", invalid="ignore"):
         k = np.where(sxx > 1e-9, np.bincount(grp, xc * yc, ng) / sxx, 1.0)
     r = y - np.clip(k, 0.8, 1.25)[grp] * x
-    _, win = np.unique(
-        np.column_stack([grp, np.floor(tt[ok] / window_s)]), axis=0, return_inverse=True
-    )
+    wk = np.floor(tt[ok] / window_s).astype(np.int64)
+    wk -= wk.min()
+    _, win = np.unique(grp * (int(wk.max()) + 1) + wk, return_inverse=True)
     win = win.ravel()
     nw = int(win.max()) + 1
     r = r - (np.bincount(win, r, nw) / np.bincount(win, minlength=nw))[win]
@@ -760,8 +763,9 @@ def check_can(odometer: CanOdometer, t, s, piece, cfg):
 
 
 def _search_offset(odometer: CanOdometer, t, s, piece, cfg) -> float | None:
-    """The CAN clock's offset: refined around each prior offset first; a coarse search
-    over the whole range only where none of those fits."""
+    """The CAN clock's offset: the prior offsets are tried first (in the order of how
+    well the log fits at each), each refined within ± ``offset_fine_s`` until one fits;
+    a search over the whole range only where none does."""
     fine = min(cfg.offset_fine_s, cfg.offset_max_s)
     # an offset is judged only where the odometer covers half the fixes or more: over a
     # few fixes at the ends of the logs, noise fits by chance
@@ -772,12 +776,14 @@ def _search_offset(odometer: CanOdometer, t, s, piece, cfg) -> float | None:
         return r if n >= least else float("inf")
 
     found = []
-    for p in cfg.offset_prior_s:
-        if abs(p) > cfg.offset_max_s:
-            continue
+    # the priors in the order of their fit as they are; each refined until one fits
+    priors = [p for p in cfg.offset_prior_s if abs(p) <= cfg.offset_max_s]
+    for p in sorted(priors, key=rms):
         d = can_clock_offset(_shifted(odometer, p), t, s, piece, fine)
         if d is not None:
             found.append((rms(p + d), p + d))
+            if found[-1][0] <= cfg.max_fit_m:
+                break
     if not any(r <= cfg.max_fit_m for r, _ in found) and cfg.offset_max_s > fine:
         grid = np.arange(-cfg.offset_max_s, cfg.offset_max_s + 0.5, 1.0)
         fit = np.array([rms(float(g)) for g in grid])
