@@ -161,26 +161,86 @@ def place(
     return Placement(f_e, f_o, f_px, f_py, f_d, f_seg, f_prob, offset, notes)
 
 
+@dataclass(frozen=True)
+class _Along:
+    """Each fix's observed along-route distance, before the fit."""
+
+    s: np.ndarray  # the observation (m along the concatenated routes)
+    weight: np.ndarray  # 1: a fix near the route; 0.05: an outlier; 1e-3: none there
+    piece: np.ndarray  # piece of the fit (segments, cut at mid-edge U-turns)
+    segment: np.ndarray
+    spans: list  # (start, end) of each piece in ``s``
+
+
 def _fit(graph, stop_node, config, obs, dec, route: _Route, fixes, mid_chosen, along):
     """The along-route distance of each of ``fixes`` (time order, kept and thinned), its
-    segment, and the CAN clock's offset found (s), if any. ``along`` (per valid fix, in
-    place): the placement's error along the route as a fraction of σ_z, set here for
-    the fixes the dead-reckoning fit placed with an odometer.
+    segment, the CAN clock's offset found (s; or ``None``) and the warnings. ``along``
+    (per valid fix, in place): the placement's error along the route as a fraction of
+    σ_z, set here for the fixes the dead-reckoning fit placed with an odometer.
 
-    Each fix is observed at its own nearest candidate on the route between its kept
-    neighbours (widened by ``smooth_window_m``); a fix without one at the
-    constant-speed position in time between them, with a negligible weight; a fix
-    farther than 3σ from the route with a small weight (an outlier). The fit is the
-    isotonic regression (pool-adjacent-violators) of those along-route distances
-    per piece: standing fixes pool into the stop's mean, and no fix is placed
-    behind the one before it. A mid-edge U-turn cuts the fit (the route's edge
-    sequence there holds a stretch that is not driven): fixes between its two
-    steps stay near the step before it."""
+    The monotone fit (isotonic regression, after a random-acceleration smoother) of the
+    observations of :func:`_observe_along` per piece: standing fixes pool into the
+    stop's mean, and no fix is placed behind the one before it; then, with an odometer,
+    the dead-reckoning fit; then stops moved before stop nodes."""
+    ob = _observe_along(obs, dec, route, fixes, mid_chosen, config.placement)
+    t = obs.fixes.t[fixes]
+    fit = ob.s.copy()
+    q = config.placement.smooth_accel_psd
+    for i0, i1 in ob.spans:
+        if i1 - i0 > 1:
+            y_, w_, ti = ob.s[i0:i1], ob.weight[i0:i1], t[i0:i1]
+            if q > 0 and i1 - i0 > 3 and (np.diff(ti) > 0).all():
+                y_ = _whittaker(ti, y_, w_ / (obs.sigma * obs.sigma), q)
+            fit[i0:i1] = isotonic_regression(y_, weights=w_).x
+    dr, ocfg, dr_along, offset, notes = _odometer(obs, config, fixes, fit, ob)
+    snap = config.stops.stop_snap_m
+    # along-route position of every stop node the route passes (an edge's end)
+    cum = route.cum
+    stop_s = cum[1:][stop_node[graph.edge_v[route.edges]]] if snap > 0 else cum[:0]
+    grids: dict = {}
+    for i0, i1 in ob.spans:
+        if i1 - i0 <= 1:
+            continue
+        ti = t[i0:i1]
+        increasing = bool((np.diff(ti) > 0).all())
+        if dr is not None and i1 - i0 > 3 and increasing:
+            sgi = int(ob.segment[i0])
+            if sgi not in grids:
+                e0, e1 = int(route.base[sgi]), int(route.base[sgi + 1])
+                grids[sgi] = route_grid(
+                    graph, route.edges[e0:e1], cum[e0 : e1 + 1], config.odometry.corner_sigma_m
+                )
+            fi = fixes[i0:i1]
+            x, y = obs.fixes.x[fi], obs.fixes.y[fi]
+            w_ = ob.weight[i0:i1]
+            fit[i0:i1] = isotonic_regression(
+                fit_along_route(fit[i0:i1], ti, x, y, w_, dr, fi, grids[sgi], ocfg), weights=w_
+            ).x
+            link = np.diff(dr.odo_gap[fi]) == 0  # fixes the odometer links to a neighbour
+            linked = np.r_[link, False] | np.r_[False, link]
+            along[fi[linked]] = dr_along
+        # the ends stay where the HMM put them at most (so the route's first and last
+        # edges hold a fix; lowering the first / raising the last keeps it monotone)
+        fit[i0] = min(fit[i0], ob.s[i0])
+        fit[i1 - 1] = max(fit[i1 - 1], ob.s[i1 - 1])
+        if snap > 0 and len(stop_s) and i1 - i0 > 2 and increasing:
+            # the fit's own speed (no CAN here); the smooth fit creeps off a second or
+            # two before the car leaves, so "standing" is < 0.6 m/s
+            v = np.gradient(fit[i0:i1], ti)
+            fit[i0:i1] = stop_before_nodes(
+                ti, fit[i0:i1], v, stop_s, snap, config.stops.stop_gap_m, v_stop=0.6
+            )
+    return fit, ob.segment, offset, notes
+
+
+def _observe_along(obs, dec, route: _Route, fixes, mid_chosen, pc) -> _Along:
+    """Each fix observed along the route: at its own nearest candidate on the route
+    between its kept neighbours (widened by ``smooth_window_m``), weight 1 (0.05 when
+    farther than 3σ from it: an outlier); a fix without one at the constant-speed
+    position in time between them, weight 10⁻³; a kept fix where the HMM put it. A
+    mid-edge U-turn cuts the fit (the route's edge sequence there holds a stretch that
+    is not driven): fixes between its two steps stay near the step before it."""
     c = obs.cands
-    f = obs.fixes
-    t_s, x, y = f.t, f.x, f.y
-    sigma = obs.sigma
-    pc, oc = config.placement, config.odometry
     kept, ht, seg = dec.steps.kept, dec.steps.t, dec.segment
     nk = len(kept)
     allr, base, cum, s_k = route.edges, route.base, route.cum, route.s_step
@@ -205,7 +265,7 @@ def _fit(graph, stop_node, config, obs, dec, route: _Route, fixes, mid_chosen, a
     # default observation: constant speed in time between the kept neighbours
     dtk = ht[b] - ht[a]
     with np.errstate(divide="ignore", invalid="ignore"):
-        frac = np.where(dtk > 0, np.clip((t_s[fixes] - ht[a]) / dtk, 0.0, 1.0), 0.0)
+        frac = np.where(dtk > 0, np.clip((obs.fixes.t[fixes] - ht[a]) / dtk, 0.0, 1.0), 0.0)
     obs_s = s_k[a] + frac * (s_k[b] - s_k[a])
     wgt = np.full(len(fixes), 1e-3)
     # each fix's candidates whose edge is on the route within [rlo, rhi]
@@ -227,85 +287,48 @@ def _fit(graph, stop_node, config, obs, dec, route: _Route, fixes, mid_chosen, a
             sel = hc[fi]
             row = cf[sel]
             obs_s[row] = cum[okey[pcl[sel]] % big] + c.offset[cidx[sel]]
-            wgt[row] = np.where(c.dist[cidx[sel]] <= 3.0 * sigma, 1.0, 0.05)
+            wgt[row] = np.where(c.dist[cidx[sel]] <= 3.0 * obs.sigma, 1.0, 0.05)
     # a kept fix is observed where the HMM put it
     is_kept = kept[a] == fixes
     obs_s[is_kept] = s_k[a[is_kept]]
     wgt[is_kept] = np.maximum(wgt[is_kept], 1.0)
-    fit = obs_s.copy()
     cuts = np.r_[0, np.flatnonzero(np.diff(piece)) + 1, len(obs_s)]
-    spans = [(i0, i1) for i0, i1 in zip(cuts[:-1].tolist(), cuts[1:].tolist(), strict=True)]
-    q = pc.smooth_accel_psd
-    for i0, i1 in spans:
-        if i1 - i0 > 1:
-            y_ = obs_s[i0:i1]
-            ti = t_s[fixes[i0:i1]]
-            if q > 0 and i1 - i0 > 3 and (np.diff(ti) > 0).all():
-                y_ = _whittaker(ti, y_, wgt[i0:i1] / (sigma * sigma), q)
-            fit[i0:i1] = isotonic_regression(y_, weights=wgt[i0:i1]).x
-    dr = obs.dr
-    offset = None
-    notes: tuple = ()
+    spans = list(zip(cuts[:-1].tolist(), cuts[1:].tolist(), strict=True))
+    return _Along(obs_s, wgt, piece, sg, spans)
+
+
+def _odometer(obs, config, fixes, fit, ob: _Along):
+    """The dead reckoning the fit uses, its noise configuration and along-route error
+    (a fraction of σ_z), the CAN clock's offset and the CAN checks' warnings.
+
+    With a CAN log: checked against the monotone fit (unit, clock offset, fit) and read
+    at the shifted times, or dropped. Without CAN or a GPS speed, in a dense trace: the
+    fit's own steps along the route. The GPS bias hardly changes between two fixes, so
+    they are nearly free of it, and the fit can carry the bias it sees across the road
+    before a turn into the position along the road after it."""
+    oc, pc = config.odometry, config.placement
+    t = obs.fixes.t
+    dr, offset, notes = obs.dr, None, ()
     if obs.odometer is not None:
-        # the CAN against the GPS (unit, clock offset, fit), from the fit without the
-        # odometer; the dead reckoning is then read at the shifted times
-        reliable = wgt >= 1.0
+        ok = ob.weight >= 1.0  # the reliable fixes
         odom, offset, notes = check_can(
-            obs.odometer, t_s[fixes[reliable]], fit[reliable], piece[reliable], config.can
+            obs.odometer, t[fixes[ok]], fit[ok], ob.piece[ok], config.can
         )
         if odom is None:  # dropped: as without a CAN log
             dr = _gps_speed_dead_reckoning(obs, oc)
         elif offset is not None or odom is not obs.odometer:
-            dr = odom.at(t_s + (offset or 0.0))
-    fcfg = oc
-    dr_along = pc.along_sigma_dead_reckoning
+            dr = odom.at(t + (offset or 0.0))
     if (
         dr is None
         and oc.enabled
         and oc.gps_odometer_max_dt_s > 0
         and len(fixes) > 3
-        and float(np.median(np.diff(t_s[fixes]))) <= oc.gps_odometer_max_dt_s
+        and float(np.median(np.diff(t[fixes]))) <= oc.gps_odometer_max_dt_s
     ):
-        # neither CAN nor a GPS speed: the fit's own steps along the route serve as
-        # the odometer. The GPS bias hardly changes between two fixes, so they are
-        # nearly free of it, and the fit below can carry the bias it sees across the
-        # road before a turn into the position along the road after it
-        dr = _own_odometer(len(t_s), fixes, fit, piece)
-        dr_along = pc.along_sigma_own_odometer
-        fcfg = replace(oc, rel=oc.gps_odometer_rel, abs_m=oc.gps_odometer_abs_m)
-    snap = config.stops.stop_snap_m
-    # along-route position of every stop node the route passes (an edge's end)
-    stop_s = cum[1:][stop_node[graph.edge_v[allr]]] if snap > 0 else cum[:0]
-    grids: dict = {}
-    for i0, i1 in spans:
-        if i1 - i0 <= 1:
-            continue
-        ti = t_s[fixes[i0:i1]]
-        if dr is not None and i1 - i0 > 3 and (np.diff(ti) > 0).all():
-            sgi = int(sg[i0])
-            if sgi not in grids:
-                e0, e1 = int(r0[i0]), int(r1[i0]) + 1
-                grids[sgi] = route_grid(graph, allr[e0:e1], cum[e0 : e1 + 1], oc.corner_sigma_m)
-            fi = fixes[i0:i1]
-            fit[i0:i1] = isotonic_regression(
-                fit_along_route(fit[i0:i1], ti, x[fi], y[fi], wgt[i0:i1], dr, fi, grids[sgi], fcfg),
-                weights=wgt[i0:i1],
-            ).x
-            link = np.diff(dr.odo_gap[fi]) == 0  # fixes the odometer links to a neighbour
-            linked = np.r_[link, False] | np.r_[False, link]
-            along[fi[linked]] = dr_along
-        # the ends stay where the HMM put them at most (so the route's first and last
-        # edges hold a fix; lowering the first / raising the last keeps it monotone)
-        fit[i0] = min(fit[i0], obs_s[i0])
-        fit[i1 - 1] = max(fit[i1 - 1], obs_s[i1 - 1])
-        if snap > 0 and len(stop_s) and i1 - i0 > 2 and (np.diff(ti) > 0).all():
-            # the fit's own speed (no CAN here); the smooth fit creeps off a second or
-            # two before the car leaves, so "standing" is < 0.6 m/s
-            v = np.gradient(fit[i0:i1], ti)
-            fit[i0:i1] = stop_before_nodes(
-                ti, fit[i0:i1], v, stop_s, snap, config.stops.stop_gap_m, v_stop=0.6
-            )
-    return fit, sg, offset, notes
+        own = replace(oc, rel=oc.gps_odometer_rel, abs_m=oc.gps_odometer_abs_m)
+        dr = _own_odometer(len(t), fixes, fit, ob.piece)
+        return dr, own, pc.along_sigma_own_odometer, offset, notes
+    return dr, oc, pc.along_sigma_dead_reckoning, offset, notes
 
 
 def _inside_probability(x, y, d, extent, sigma: float, p_out: float) -> np.ndarray:
