@@ -64,13 +64,16 @@ def site(tmp_path_factory):
 
 
 def _edited_copy(st: Store, src: str, dst: str) -> None:
-    """``dst``: ``src`` with fixes 10-14 unmatched and a new segment from fix 15 on."""
+    """``dst``: ``src`` with fixes 10-14 unmatched and a new segment from fix 15 on
+    (``break_reason`` ``no_candidate``)."""
     for table in ("gps", "can", "frames", "features"):
         st.write(table, dst, st.read(table, src).drop(columns="drive_id"), {"fingerprint": "t"})
     m = st.read("matched", src).drop(columns="drive_id")
     for c in ("edge_id", "offset_m", "snap_lat", "snap_lon", "dist_m", "prob"):
         m.loc[10:14, c] = None
     m.loc[15:, "segment"] = 1
+    m["break_reason"] = None
+    m.loc[15:, "break_reason"] = "no_candidate"  # as the matcher writes it: per segment
     st.write("matched", dst, m, {"fingerprint": "t"})
     r = st.read("route", src).drop(columns="drive_id")
     st.write("route", dst, pd.concat([r, r.assign(segment=1)]), {"fingerprint": "t"})
@@ -257,6 +260,11 @@ def test_drive_page_draws_every_fix_and_route_edge(site, written, browser, tmp_p
         assert drawn["matched route"]["pieces"] == n_route
         assert drawn.get("segment break", {"points": 0})["points"] == breaks
         assert drawn["graph"]["pieces"] > 10  # edges around the drive
+        if breaks:
+            text = tab.evaluate(
+                "document.getElementById('map').data.find(t => t.name === 'segment break').text"
+            )
+            assert text == ["segment break → segment 1<br>reason: no_candidate"]
         assert tab.errors == []
         if d == "drive_000":
             shot = tmp_path / "view_drive.png"
