@@ -1740,3 +1740,20 @@ def test_lattice_step_by_step_gives_the_offline_decoding():
     assert online == dec.layers.edge[rows, dec.state].tolist()
     # the route: straight on to node 1, then north
     assert set(online) == {0, 1}
+
+
+def test_cli_prints_the_share_matched_and_warns_when_it_is_low(tmp_path, capsys):
+    from mapfeat.cli import main
+
+    g = make_graph([(0, 0, 1, [(0, 0), (1000, 0)], True), (1, 2, 3, [(0, 400), (1000, 400)], True)])
+    gdir = g.save(tmp_path / "g")
+    x = np.arange(100, 300, 10.0)
+    y = np.where(np.arange(len(x)) < 5, 2.0, 200.0)  # 5 of 20 fixes near a road
+    tr = make_trace(x, y)
+    csv = tmp_path / "trace.csv"
+    tr.assign(ts=tr["ts"].astype("int64") / 1e6).to_csv(csv, index=False)
+    out = tmp_path / "out"
+    assert main(["match", "--graph", str(gdir), "--gps", str(csv), "--out", str(out)]) == 0
+    err = capsys.readouterr().err.strip().splitlines()
+    assert any("match: 20 fixes, 5 matched (25%), 1 segment(s)" in ln for ln in err)
+    assert err[-1].startswith("mapfeat match: warning: only 25% of the fixes (5 of 20)")
