@@ -184,7 +184,11 @@ class OnlineMatcher:
         fix decided by its own push).
     sigma_window
         With ``sigma_z`` unset: σ_z is 1.4826 × the median distance of the last
-        ``sigma_window`` fixes to their nearest road, clipped as offline.
+        ``sigma_window`` fixes to their nearest road, clipped as offline; until that
+        many fixes have been seen, the missing ones count as fixes at the distance a σ_z
+        of ``sigma_prior_m`` gives.
+    sigma_prior_m
+        That prior σ_z (m): a typical consumer GPS.
     matcher
         A :class:`~mapfeat.match.Matcher` of the same graph and config to reuse (its
         turn graph and spatial index), e.g. one per graph for many streams.
@@ -211,6 +215,7 @@ class OnlineMatcher:
         config: MatchConfig | None = None,
         lag_s: float = 0.0,
         sigma_window: int = 300,
+        sigma_prior_m: float = 4.0,
         matcher: Matcher | None = None,
     ) -> None:
         lag = float(lag_s)
@@ -218,6 +223,8 @@ class OnlineMatcher:
             raise InputError(f"lag_s must be a finite number >= 0, got {lag_s!r}")
         if int(sigma_window) < 1:
             raise InputError(f"sigma_window must be >= 1, got {sigma_window!r}")
+        if not (math.isfinite(float(sigma_prior_m)) and float(sigma_prior_m) > 0):
+            raise InputError(f"sigma_prior_m must be a number > 0, got {sigma_prior_m!r}")
         self._m = matcher if matcher is not None else Matcher(graph, config)
         self.graph = graph
         self.config = self._m.config
@@ -228,8 +235,12 @@ class OnlineMatcher:
         self._edge_len = self._m.edge_len
         self._stop_node = self._m.stop_node
         self._last_pos = None  # (step, edge, offset) of the last fix emitted on a step
-        self._dists: deque = deque(maxlen=int(sigma_window))  # σ_z estimate
+        # the σ_z estimate: the window starts full of a prior's distances, which the
+        # fixes' own push out (the first fixes share one GPS bias: alone they say little)
+        d0 = float(sigma_prior_m) / _MAD
+        self._dists: deque = deque([d0] * int(sigma_window), maxlen=int(sigma_window))
         self._recent: deque = deque()  # (t, x, y) of the last 2 stop windows
+        self._raw: deque = deque()  # (t, x, y) of the fixes near the waiting ones
         self._cand_fixes: deque = deque(maxlen=3)  # (t, x, y) of the last fixes on a road
         self._spike = None  # the newest step's fix, and how to take it out again
         self._devs: deque = deque(maxlen=int(sigma_window))  # β estimate (beta=None)
@@ -250,13 +261,14 @@ class OnlineMatcher:
     def buffered(self) -> dict[str, int]:
         """Sizes of the internal buffers (for monitoring memory): ``steps`` (trellis
         layers), ``fixes`` (fixes waiting for their lag), ``sigma`` (distances of the
-        σ_z estimate), ``recent`` (positions of the stop test), ``segments`` (break
-        reasons kept)."""
+        σ_z estimate), ``recent`` (positions of the stop test), ``raw`` (positions of
+        the speed estimate), ``segments`` (break reasons kept)."""
         return {
             "steps": len(self._steps),
             "fixes": len(self._fixes),
             "sigma": len(self._dists),
             "recent": len(self._recent),
+            "raw": len(self._raw),
             "segments": len(self._reasons),
         }
 
@@ -456,6 +468,7 @@ class OnlineMatcher:
         w = st.stop_window_s
         recent = self._recent
         recent.append((t, x, y))
+        self._raw.append((t, x, y))
         while recent and recent[0][0] < t - 2 * w:
             recent.popleft()
         if st.stop_radius_factor <= 0 or w <= 0:
@@ -555,14 +568,19 @@ class OnlineMatcher:
 
     def _trim(self) -> None:
         """Drop the layers no waiting fix needs: those decided, older than the
-        smoothing window before the oldest waiting fix (the current one stays)."""
+        smoothing window before the oldest waiting fix, but for two (the current one
+        stays)."""
         steps = self._steps
         if self._fixes:
             need = (self._fixes[0].ts - self._t0_us) / 1e6 - _SMOOTH_REACH * _SMOOTH_TAU_S
         else:
             need = steps[-1].t - _SMOOTH_REACH * _SMOOTH_TAU_S if steps else 0.0
-        while len(steps) > 1 and steps[0].pending == 0 and steps[0].t < need:
+        # (and two more before: the path's edges into the waiting fixes' edges)
+        while len(steps) > 3 and steps[2].pending == 0 and steps[2].t < need:
             steps.popleft()
+        raw = self._raw
+        while raw and raw[0][0] < need:
+            raw.popleft()
         # the break reasons: only those of the current segment and of waiting fixes are
         # still read
         lo = self._fixes[0].seg if self._fixes else self._seg
@@ -608,7 +626,7 @@ class OnlineMatcher:
             s_own, e_own, o_own = path.project(j, f.layer)
         else:
             s_own, e_own, o_own = path.s[j], int(path.e[j]), float(path.o[j])
-        s_hat, v = path.smooth(j, t, s_own, not f.thinned)
+        s_hat, _ = path.smooth(j, t, s_own, not f.thinned)
         last = self._last_pos
         if last is not None:
             # never behind the fix emitted before it on the same path (as offline's
@@ -617,7 +635,8 @@ class OnlineMatcher:
             if 0 <= i <= j and path.piece[i] == path.piece[j] and path.e[i] == last[1]:
                 s_hat = max(s_hat, path.s[i] + (last[2] - path.o[i]))
         e, off = path.locate(j, s_hat, e_own, o_own, s_own, self._edge_len)
-        e, off = self._before_stop(path, j, e, off, v)
+        # standing: from the fixes themselves (the path's steps jitter at a stop)
+        e, off = self._before_stop(path, j, e, off, self._raw_speed(t))
         self._last_pos = (f.step.n, e, off) if e == int(path.e[j]) else None
         px, py, _ = self.graph.interpolate(np.array([e]), np.array([off]))
         px, py = float(px[0]), float(py[0])
@@ -654,6 +673,21 @@ class OnlineMatcher:
             int(decided_us),
             flushed,
         )
+
+    def _raw_speed(self, t: float) -> float:
+        """The car's speed at ``t`` from the fixes themselves (m/s): a straight-line fit
+        in time of their positions within the smoothing reach (``inf``: too few)."""
+        reach = _SMOOTH_REACH * _SMOOTH_TAU_S
+        pts = np.array([p for p in self._raw if abs(p[0] - t) <= reach])
+        if len(pts) < 4:
+            return math.inf
+        tt = pts[:, 0] - pts[:, 0].mean()
+        var = float((tt * tt).sum())
+        if var <= 1e-9:
+            return math.inf
+        vx = float((tt * (pts[:, 1] - pts[:, 1].mean())).sum()) / var
+        vy = float((tt * (pts[:, 2] - pts[:, 2].mean())).sum()) / var
+        return math.hypot(vx, vy)
 
     def _before_stop(self, path: _Path, j: int, e: int, off: float, v: float):
         """A car standing less than ``stop_snap_m`` past a stop node (signal, sign,
@@ -745,10 +779,10 @@ class _Path:
 
     def project(self, j: int, layer):
         """A thinned fix's own nearest candidate on the edges of the path's steps
-        ``j - 1 .. j + 1`` (same piece): its along-route distance, edge, offset; the
+        ``j - 2 .. j + 2`` (same piece): its along-route distance, edge, offset; the
         step's own position where none is."""
         best = None
-        for i in (j, j + 1, j - 1):
+        for i in (j, j + 1, j - 1, j + 2, j - 2):
             if not 0 <= i < len(self.e) or self.piece[i] != self.piece[j]:
                 continue
             hit = np.flatnonzero(layer.edge[0] == self.e[i])
