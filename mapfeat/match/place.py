@@ -138,8 +138,11 @@ def place(
     )
     route = _Route.of(dec, edge_len)
     # each fix's placement error along the route, as a fraction of sigma
+    s, sg, offset, notes, linked, dr_along = _fit(
+        graph, stop_node, config, obs, dec, route, fixes, mid_chosen
+    )
     along = np.full(m, config.placement.along_sigma_gps)
-    s, sg, offset, notes = _fit(graph, stop_node, config, obs, dec, route, fixes, mid_chosen, along)
+    along[fixes[linked]] = dr_along
     r0 = route.base[sg]
     r1 = route.base[sg + 1] - 1
     k = np.clip(np.searchsorted(route.cum, s, side="left") - 1, r0, r1)  # a node: edge in
@@ -172,11 +175,11 @@ class _Along:
     spans: list  # (start, end) of each piece in ``s``
 
 
-def _fit(graph, stop_node, config, obs, dec, route: _Route, fixes, mid_chosen, along):
+def _fit(graph, stop_node, config, obs, dec, route: _Route, fixes, mid_chosen):
     """The along-route distance of each of ``fixes`` (time order, kept and thinned), its
-    segment, the CAN clock's offset found (s; or ``None``) and the warnings. ``along``
-    (per valid fix, in place): the placement's error along the route as a fraction of
-    σ_z, set here for the fixes the dead-reckoning fit placed with an odometer.
+    segment, the CAN clock's offset found (s; or ``None``), the warnings, which of the
+    fixes the dead-reckoning fit linked to a neighbour by an odometer, and their error
+    along the route (a fraction of σ_z).
 
     The monotone fit (isotonic regression, after a random-acceleration smoother) of the
     observations of :func:`_observe_along` per piece: standing fixes pool into the
@@ -198,6 +201,7 @@ def _fit(graph, stop_node, config, obs, dec, route: _Route, fixes, mid_chosen, a
     cum = route.cum
     stop_s = cum[1:][stop_node[graph.edge_v[route.edges]]] if snap > 0 else cum[:0]
     grids: dict = {}
+    linked_all = np.zeros(len(fixes), dtype=bool)
     for i0, i1 in ob.spans:
         if i1 - i0 <= 1:
             continue
@@ -217,8 +221,7 @@ def _fit(graph, stop_node, config, obs, dec, route: _Route, fixes, mid_chosen, a
                 fit_along_route(fit[i0:i1], ti, x, y, w_, dr, fi, grids[sgi], ocfg), weights=w_
             ).x
             link = np.diff(dr.odo_gap[fi]) == 0  # fixes the odometer links to a neighbour
-            linked = np.r_[link, False] | np.r_[False, link]
-            along[fi[linked]] = dr_along
+            linked_all[i0:i1] = np.r_[link, False] | np.r_[False, link]
         # the ends stay where the HMM put them at most (so the route's first and last
         # edges hold a fix; lowering the first / raising the last keeps it monotone)
         fit[i0] = min(fit[i0], ob.s[i0])
@@ -230,7 +233,7 @@ def _fit(graph, stop_node, config, obs, dec, route: _Route, fixes, mid_chosen, a
             fit[i0:i1] = stop_before_nodes(
                 ti, fit[i0:i1], v, stop_s, snap, config.stops.stop_gap_m, v_stop=0.6
             )
-    return fit, ob.segment, offset, notes
+    return fit, ob.segment, offset, notes, linked_all, dr_along
 
 
 def _observe_along(obs, dec, route: _Route, fixes, mid_chosen, pc) -> _Along:
