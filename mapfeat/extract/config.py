@@ -6,7 +6,21 @@ from dataclasses import dataclass, fields
 
 from mapfeat.errors import ConfigError
 
-__all__ = ["ExtractConfig", "FEATURE_COLUMNS", "OUTPUT_COLUMNS", "FUTURE_HEADING_M"]
+__all__ = [
+    "ExtractConfig",
+    "FEATURE_COLUMNS",
+    "OUTPUT_COLUMNS",
+    "FUTURE_HEADING_M",
+    "MODES",
+    "FREE_FLOW_SOURCES",
+]
+
+#: Extraction modes: ``causal`` (point in time: a row at t from logs up to t) and
+#: ``offline`` (positions smoothed with the whole drive).
+MODES: tuple[str, ...] = ("causal", "offline")
+
+#: Values of the ``free_flow_source`` column.
+FREE_FLOW_SOURCES: tuple[str, ...] = ("fleet", "geometry")
 
 #: Look-ahead distances of the ``future_heading_*`` features (6.a–e in docs/features.md), metres.
 FUTURE_HEADING_M: tuple[int, ...] = (1, 5, 10, 20, 50)
@@ -27,7 +41,14 @@ FEATURE_COLUMNS: tuple[str, ...] = (
 )
 
 #: Columns of :func:`~mapfeat.extract.extract_drive` (the store adds ``drive_id``).
-OUTPUT_COLUMNS: tuple[str, ...] = ("ts", "segment", "s_m", "edge_id", *FEATURE_COLUMNS)
+OUTPUT_COLUMNS: tuple[str, ...] = (
+    "ts",
+    "segment",
+    "s_m",
+    "edge_id",
+    *FEATURE_COLUMNS,
+    "free_flow_source",
+)
 
 
 @dataclass(frozen=True)
@@ -36,6 +57,31 @@ class ExtractConfig:
 
     Attributes
     ----------
+    mode
+        ``"causal"`` (the default): the position at grid time t comes from the fixes and
+        CAN samples up to t only (fixes matched by the online matcher with lag 0, a
+        forward filter along the route, dead reckoning after the last fix), so a row at t
+        never carries the motion after t. ``"offline"``: positions interpolated between
+        fixes and smoothed over ``±can_smoothing_s`` (hindsight; a separate feature
+        version in the store). The route ahead (the driven route, standing in for the
+        planned route) is used by both.
+    odometry
+        Whether CAN speed shapes the position between fixes (causal: dead reckoning from
+        the last fix; offline: the CAN-shaped interpolation and residual smoothing).
+        False: GPS only (causal: a constant-velocity filter).
+    gps_sigma_m
+        Causal mode: standard deviation of a fix's along-route position (m).
+    odometry_drift
+        Causal mode: relative error of the CAN distance (fraction of the distance driven).
+    accel_sigma_mps2
+        Causal mode without CAN: standard deviation of the acceleration of the
+        constant-velocity model (m/s²).
+    gate_m
+        Causal mode: a fix further than ``max(gate_m, 4 σ)`` from the prediction is
+        skipped; three skipped in a row restart the filter at the fix.
+    dead_reckon_max_s
+        Causal mode: rows are written up to this long after the last fix used; later
+        grid times (a GPS outage) have no row until the next fix.
     grid_step_s
         Step of the time grid in seconds; grid times are multiples of it.
     lookahead_m
@@ -64,8 +110,10 @@ class ExtractConfig:
     free_flow_window_m
         The geometric free-flow speed uses the largest curvature on ``[s, s + window]``.
     free_flow
-        ``"geometry"`` (curve speed capped by the limit) or ``"fleet"`` (median speed
-        observed per edge in the other drives of the store, geometry where too few).
+        ``"fleet"`` (the default: median speed observed per edge in the *other* drives
+        of the store, leave-one-out, with the geometric value where the fleet has too
+        few samples) or ``"geometry"`` (curve speed capped by the limit everywhere). The
+        ``free_flow_source`` column says which one each row got.
     fleet_min_samples
         An edge needs at least this many observed speeds for the fleet value.
     can_max_gap_s
@@ -84,6 +132,13 @@ class ExtractConfig:
         How far before the node such a stop is placed.
     """
 
+    mode: str = "causal"
+    odometry: bool = True
+    gps_sigma_m: float = 5.0
+    odometry_drift: float = 0.03
+    accel_sigma_mps2: float = 1.0
+    gate_m: float = 15.0
+    dead_reckon_max_s: float = 5.0
     grid_step_s: float = 0.1
     lookahead_m: float = 250.0
     node_pass_m: float = 0.0
@@ -95,7 +150,7 @@ class ExtractConfig:
     curvature_min_rel_det: float = 1e-10
     a_lat_mps2: float = 2.0
     free_flow_window_m: float = 40.0
-    free_flow: str = "geometry"
+    free_flow: str = "fleet"
     fleet_min_samples: int = 5
     can_max_gap_s: float = 1.0
     can_smoothing_s: float = 20.0
@@ -103,7 +158,20 @@ class ExtractConfig:
     stop_gap_m: float = 1.0
 
     def __post_init__(self) -> None:
+        if self.mode not in MODES:
+            raise ConfigError(
+                f"ExtractConfig.mode must be 'causal' or 'offline', got {self.mode!r}"
+            )
+        if not isinstance(self.odometry, bool):
+            raise ConfigError(
+                f"ExtractConfig.odometry must be True or False, got {self.odometry!r}"
+            )
         positive = (
+            "gps_sigma_m",
+            "odometry_drift",
+            "accel_sigma_mps2",
+            "gate_m",
+            "dead_reckon_max_s",
             "grid_step_s",
             "lookahead_m",
             "road_heading_probe_m",

@@ -6,6 +6,7 @@ import numpy as np
 import pandas as pd
 
 from mapfeat.errors import ExtractError
+from mapfeat.extract.causal import CanOdometry, causal_positions
 from mapfeat.extract.config import OUTPUT_COLUMNS, ExtractConfig
 from mapfeat.extract.features import features_along_route
 from mapfeat.extract.position import fix_positions, grid_positions, grid_times
@@ -50,7 +51,8 @@ def empty_features() -> pd.DataFrame:
             out[name] = pd.arrays.ArrowExtensionArray(pa.array([], type=pa.list_(pa.float32())))
         else:
             out[name] = np.empty(0, np.float32)
-    return out
+    out["free_flow_source"] = pd.Series([], dtype=object)
+    return out[list(OUTPUT_COLUMNS)]
 
 
 def extract_drive(
@@ -65,7 +67,14 @@ def extract_drive(
 ) -> pd.DataFrame:
     """The feature grid of one drive, per matched segment.
 
-    For every segment of ``route``: its fixes (rows of ``matched`` with that segment and
+    ``config.mode == "causal"`` (the default): positions from :func:`causal_positions`
+    (a forward filter over the fixes in time order, dead reckoning after the last fix; a
+    row at t uses the fixes and CAN samples up to t only). For the point-in-time
+    guarantee ``matched`` must be causal too: the online matcher at lag 0
+    (:func:`~mapfeat.extract.causal.causal_matched`, what the store job uses); the
+    route ahead is ``route`` (the driven route standing in for the planned route).
+
+    ``config.mode == "offline"``: for every segment of ``route``: its fixes (rows of ``matched`` with that segment and
     an edge) are placed along the segment's route (:func:`fix_positions`); grid times are
     the multiples of ``config.grid_step_s`` between the segment's first and last fix;
     positions there come from :func:`grid_positions` (CAN-shaped where CAN covers the
@@ -81,7 +90,8 @@ def extract_drive(
     route
         The matched path: ``segment``, ``seq``, ``edge_id``.
     can
-        Optional CAN log with ``ts`` and ``speed_kmh``.
+        Optional CAN log with ``ts`` and ``speed_kmh`` (ignored with
+        ``config.odometry`` False).
     config
         Extraction parameters.
     edge_free_flow_kmh
@@ -94,7 +104,8 @@ def extract_drive(
     pandas.DataFrame
         ``OUTPUT_COLUMNS``: ``ts`` (datetime64[us, UTC]), ``segment`` (int32), ``s_m``
         (float64, along the segment's route), ``edge_id`` (int64) and the 15 features,
-        sorted by ``ts``.
+        sorted by ``ts``, and ``free_flow_source`` (``fleet`` where the row's
+        free-flow speed is the fleet value, else ``geometry``).
 
     Raises
     ------
@@ -144,14 +155,101 @@ def extract_drive(
     if m_has.any():
         m_idx[m_has] = np.asarray(graph.edge_index(m_edge_id[m_has]), dtype=np.int64)
 
-    parts = []
-    for seg in np.unique(r_seg):
+    segs = np.unique(r_seg)
+    routes, route_edges = [], []
+    for seg in segs:
         sel = r_seg == seg
         edges = r_idx[sel][np.argsort(r_seq[sel], kind="stable")]
         try:
-            R = build_route(graph, edges)
+            routes.append(build_route(graph, edges))
         except ExtractError as exc:
             raise ExtractError(f"{where}: segment {seg}: {exc}") from None
+        route_edges.append(edges)
+    if not config.odometry:
+        can_t = can_v = None
+    fix = (m_ts, m_idx, m_off, m_seg)
+    can_tv = (can_t, can_v)
+    if config.mode == "causal":
+        parts = _causal_parts(graph, segs, routes, route_edges, fix, can_tv, step_us, config)
+    else:
+        parts = _offline_parts(graph, segs, routes, route_edges, fix, can_tv, step_us, config)
+    parts = [_with_source(graph, p, edge_free_flow_kmh, config) for p in parts]
+    if not parts:
+        return empty_features()
+    out = pd.concat(parts, ignore_index=True)
+    out = out.sort_values("ts", kind="stable", ignore_index=True)
+    return out[list(OUTPUT_COLUMNS)]
+
+
+def _frame(graph, edges, R, tg: np.ndarray, sg: np.ndarray, seg, config) -> pd.DataFrame:
+    """Feature rows of one segment at grid times ``tg`` (µs) and distances ``sg``."""
+    feats = features_along_route(graph, edges, sg, config, route=R)
+    feats.insert(0, "s_m", sg)
+    feats.insert(0, "segment", np.full(len(tg), seg, np.int32))
+    feats.insert(0, "ts", pd.to_datetime(tg, unit="us", utc=True).astype("datetime64[us, UTC]"))
+    return feats
+
+
+def _with_source(graph, feats: pd.DataFrame, edge_ff, config: ExtractConfig) -> pd.DataFrame:
+    """Fleet free-flow speeds where the fleet knows the edge; ``free_flow_source`` says
+    which rows got them (the rest keep the geometric value)."""
+    fleet = np.zeros(len(feats), bool)
+    if edge_ff is not None and config.free_flow == "fleet" and len(feats):
+        idx = np.asarray(graph.edge_index(feats["edge_id"].to_numpy(np.int64)), np.int64)
+        val = np.asarray(edge_ff, np.float64)[np.maximum(idx, 0)]
+        fleet = (idx >= 0) & np.isfinite(val)
+        feats["free_flow_speed_kmh"] = np.where(
+            fleet, val, feats["free_flow_speed_kmh"].to_numpy(np.float64)
+        ).astype(np.float32)
+    feats["free_flow_source"] = np.where(fleet, "fleet", "geometry").astype(object)
+    return feats
+
+
+def _causal_parts(graph, segs, routes, route_edges, fix, can_tv, step_us, config) -> list:
+    """Feature rows of the causal mode (see :func:`causal_positions`)."""
+    m_ts, m_idx, m_off, m_seg = fix
+    can_t, can_v = can_tv
+    has = m_idx >= 0
+    if not has.any():
+        return []
+    order = np.argsort(m_ts, kind="stable")
+    order = order[has[order]]
+    t_us = m_ts[order]
+    t0 = int(t_us[0])
+    odo = None
+    if can_t is not None and len(can_t) >= 2:
+        odo = CanOdometry.of((can_t - t0) / 1e6, can_v, config.can_max_gap_s)
+    stop_s = [R.node_s[stop_nodes(graph, R.node_index)] for R in routes]
+    # grid times from the first fix until the last one used can still dead-reckon to
+    tg = grid_times(t0, int(t_us[-1] + config.dead_reckon_max_s * 1e6), step_us)
+    k, sg = causal_positions(
+        routes,
+        stop_s,
+        (t_us - t0) / 1e6,
+        m_idx[order],
+        m_off[order],
+        m_seg[order],
+        (tg - t0) / 1e6,
+        odo,
+        config,
+    )
+    parts = []
+    for n, seg in enumerate(segs):
+        sel = k == n
+        if sel.any():
+            R = routes[n]
+            s_n = np.clip(sg[sel], 0.0, R.length)
+            parts.append(_frame(graph, route_edges[n], R, tg[sel], s_n, seg, config))
+    return parts
+
+
+def _offline_parts(graph, segs, routes, route_edges, fix, can_tv, step_us, config) -> list:
+    """Feature rows of the offline mode: positions interpolated between the fixes of
+    each segment (CAN-shaped and smoothed where CAN covers them)."""
+    m_ts, m_idx, m_off, m_seg = fix
+    can_t, can_v = can_tv
+    parts = []
+    for seg, R, edges in zip(segs, routes, route_edges, strict=True):
         fm = (m_seg == seg) & (m_idx >= 0)
         if not fm.any():
             continue
@@ -183,15 +281,5 @@ def extract_drive(
         else:
             sg, _ = grid_positions(sec, s_fix, (tg - t0) / 1e6)
         sg = np.clip(sg, 0.0, R.length)  # smoothing may reach past the route's ends
-        feats = features_along_route(
-            graph, edges, sg, config, edge_free_flow_kmh=edge_free_flow_kmh, route=R
-        )
-        feats.insert(0, "s_m", sg)
-        feats.insert(0, "segment", np.full(len(tg), seg, np.int32))
-        feats.insert(0, "ts", pd.to_datetime(tg, unit="us", utc=True).astype("datetime64[us, UTC]"))
-        parts.append(feats)
-    if not parts:
-        return empty_features()
-    out = pd.concat(parts, ignore_index=True)
-    out = out.sort_values("ts", kind="stable", ignore_index=True)
-    return out[list(OUTPUT_COLUMNS)]
+        parts.append(_frame(graph, edges, R, tg, sg, seg, config))
+    return parts

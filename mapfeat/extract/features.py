@@ -87,8 +87,8 @@ def fit_curvature(x: np.ndarray, y: np.ndarray, w: np.ndarray, min_rel_det: floa
 def route_curvature(route: RouteGeometry, config: ExtractConfig) -> tuple[np.ndarray, np.ndarray]:
     """Curvature along the whole route on a uniform resampling.
 
-    The route is resampled every ``h <= curvature_step_m`` metres (``h`` divides the route
-    length); at every sample a circle is fitted to the samples within
+    The route is resampled every ``curvature_step_m`` metres from its start (plus its
+    end point); at every sample a circle is fitted to the samples within
     ``±curvature_half_window_m`` that lie on the route (windows are truncated at its ends).
 
     Parameters
@@ -106,11 +106,16 @@ def route_curvature(route: RouteGeometry, config: ExtractConfig) -> tuple[np.nda
     from numpy.lib.stride_tricks import sliding_window_view
 
     length = route.length
-    n_steps = max(1, int(np.ceil(length / config.curvature_step_m - 1e-9)))
-    d = np.linspace(0.0, length, n_steps + 1)
+    h = float(config.curvature_step_m)
+    # samples at fixed multiples of h from the route start (and its end), so the value at
+    # s never depends on how far the route goes on: a route cut further ahead gives the
+    # same curvature behind the cut
+    d = np.arange(0.0, length, h) if length > 0 else np.zeros(1)
     if length <= 0:
+        d = np.array([0.0, max(length, 0.0)])
         return d, np.zeros_like(d)
-    h = length / n_steps
+    if length - d[-1] > 1e-9:
+        d = np.append(d, length)
     px, py = route.point_at(d)
     half = max(1, int(round(config.curvature_half_window_m / h)))
     width = 2 * half + 1

@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from mapfeat._codehash import stage_code
-from mapfeat.errors import ExtractError, InputError
+from mapfeat.errors import ExtractError, InputError, StoreError
 from mapfeat.extract.config import ExtractConfig
 
 __all__ = ["extract_store", "fleet_samples", "fleet_edge_speeds", "STAGE"]
@@ -303,10 +303,14 @@ def extract_store(
     fleet_path = None
     try:
         if config.free_flow == "fleet":
-            all_drives = sorted(matched)
-            extra["fleet_fp"] = store.fingerprint(
-                {d: [_part_fp(store, "matched", d), _part_fp(store, "can", d)] for d in all_drives}
-            )
+            fps = {}
+            for d in sorted(matched):
+                try:
+                    fps[d] = [_part_fp(store, "matched", d), _part_fp(store, "can", d)]
+                except StoreError:
+                    continue  # damaged: left out of the fleet; its own task records why
+            all_drives = sorted(fps)
+            extra["fleet_fp"] = store.fingerprint(fps)
             extra["fleet_drives"] = {d: i for i, d in enumerate(all_drives)}
             samples = fleet_samples(store, all_drives, config)
             tmpdir = tempfile.mkdtemp(prefix="mapfeat-fleet-")
