@@ -207,6 +207,9 @@ REVIEWED = {
         "src",
         "table",
         "_table_sql(con, root, table)",
+        "sqls[table]",  # SQL built by _table_sql / _errors_sql (values through _lit)
+        "_file_list(root, files)",  # a list of _lit-quoted file paths
+        "_file_list(root, [p])",
         "samples_sql(None, can_us, frame_us, **have)",
         "name",
         "sql",

@@ -358,10 +358,10 @@ def create_views(
         con.execute(f"CREATE OR REPLACE VIEW {table} AS {sqls[table]}")
     can_us = max(1, int(round(float(can_tolerance_s) * 1e6)))
     frame_us = max(1, int(round(float(frame_tolerance_s) * 1e6)))
-    joins = {"with_can": have["can"], "with_frames": have["frames"]}
-    con.execute(f"CREATE OR REPLACE VIEW samples AS {samples_sql(None, can_us, frame_us, **joins)}")
+    have = {"with_can": have["can"], "with_frames": have["frames"]}
+    con.execute(f"CREATE OR REPLACE VIEW samples AS {samples_sql(None, can_us, frame_us, **have)}")
     for name, cond in SCENARIOS.items():
-        sql = samples_sql(cond, can_us, frame_us, **joins)
+        sql = samples_sql(cond, can_us, frame_us, **have)
         con.execute(f"CREATE OR REPLACE VIEW {name} AS {sql}")
     if warn:
         _warn(left_out)
