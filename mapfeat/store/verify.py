@@ -22,7 +22,7 @@ import sys
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from mapfeat.errors import DriveLogError
+from mapfeat.errors import DriveLogError, StoreError
 from mapfeat.store.layout import DATA_FILE, table_dir
 from mapfeat.store.schemas import TABLES
 from mapfeat.store.store import QUARANTINE_PREFIX, Store
@@ -114,13 +114,16 @@ def verify_store(
     bar = tqdm(todo, desc="verify", unit="part", file=sys.stderr, disable=not progress)
     for table, drive in bar:
         problem = st.check(table, drive, deep=deep)
+        try:
+            if problem is not None and quarantine:
+                st.quarantine(table, drive, problem)
+            elif quarantine and (table, drive) in held:
+                st.clear_error(QUARANTINE_PREFIX + table, drive)
+        except (StoreError, OSError) as exc:  # a read-only store: report all the same
+            problem = f"{problem} (not quarantined: {exc})" if problem else None
         if problem is not None:
             bad.add((table, drive))
             damaged.append(Finding(table, drive, "damaged", problem))
-            if quarantine:
-                st.quarantine(table, drive, problem)
-        elif quarantine and (table, drive) in held:
-            st.clear_error(QUARANTINE_PREFIX + table, drive)
     for table, drive in todo:
         if table in DERIVED_TABLES and (table, drive) not in bad:
             gone = st.stale_inputs(table, drive)
