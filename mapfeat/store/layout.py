@@ -8,8 +8,12 @@ Layout (see ``docs/store.md``)::
       frames/drive_id=<id>/part-0.parquet     + _manifest.json
       matched/drive_id=<id>/part-0.parquet    + _manifest.json
       route/drive_id=<id>/part-0.parquet      + _manifest.json
-      features/v1/drive_id=<id>/part-0.parquet + _manifest.json
+      features/v2/drive_id=<id>/part-0.parquet + _manifest.json   (causal, the default)
+      features/v2_offline/drive_id=<id>/part-0.parquet + _manifest.json   (offline)
       errors/stage=<stage>/drive_id=<id>/part-0.parquet
+
+The sidecar ``_manifest.json`` is the footer's manifest plus ``content`` (SHA-256 and size
+of the data file); a damaged partition is recorded under ``errors/stage=quarantine_<table>``.
 
 A drive id is the drive's folder name. It must match :data:`DRIVE_ID_PATTERN` (letters,
 digits, ``.``, ``_``, ``-``; starting with a letter or digit; no ``..``), so that no id can
@@ -26,6 +30,7 @@ from mapfeat.errors import InputError, StoreError
 __all__ = [
     "DRIVE_ID_PATTERN",
     "FEATURES_VERSION",
+    "FEATURE_VERSIONS",
     "DATA_FILE",
     "MANIFEST_FILE",
     "validate_drive_id",
@@ -40,7 +45,14 @@ DRIVE_ID_PATTERN = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]{0,127}")
 _STAGE_PATTERN = re.compile(r"[a-z][a-z0-9_]{0,31}")
 
 #: Current feature-set version: ``features`` lives under ``features/v<N>/``.
-FEATURES_VERSION = 1
+FEATURES_VERSION = 2
+#: Feature versions mapfeat writes, by table name: ``features`` is the point-in-time
+#: (causal) extraction, ``features_offline`` the one smoothed with the whole drive. Both
+#: have the ``features`` schema. ``features/v1/`` (older stores) stays readable by path.
+FEATURE_VERSIONS: dict[str, str] = {
+    "features": f"v{FEATURES_VERSION}",
+    "features_offline": f"v{FEATURES_VERSION}_offline",
+}
 #: Name of the one data file of a partition.
 DATA_FILE = "part-0.parquet"
 #: Name of a partition's manifest (leading ``_`` so Spark/pyarrow datasets skip it).
@@ -82,10 +94,10 @@ def table_dir(root: Path, table: str) -> Path:
     """Folder holding the partitions of ``table`` (``features`` is versioned)."""
     from mapfeat.store.schemas import TABLES
 
+    if table in FEATURE_VERSIONS:
+        return root / "features" / FEATURE_VERSIONS[table]
     if table not in TABLES:
         raise StoreError(f"unknown table {table!r}; tables: {', '.join(TABLES)}")
-    if table == "features":
-        return root / "features" / f"v{FEATURES_VERSION}"
     return root / table
 
 
