@@ -1757,3 +1757,20 @@ def test_cli_prints_the_share_matched_and_warns_when_it_is_low(tmp_path, capsys)
     err = capsys.readouterr().err.strip().splitlines()
     assert any("match: 20 fixes, 5 matched (25%), 1 segment(s)" in ln for ln in err)
     assert err[-1].startswith("mapfeat match: warning: only 25% of the fixes (5 of 20)")
+
+
+def test_a_dropped_can_log_is_noted_in_the_drives_lineage(tmp_path, sim_can):
+    from mapfeat.match import match_store
+    from mapfeat.store import Store
+
+    s = sim_can
+    gdir = s.matcher.graph.save(tmp_path / "graph")
+    store = Store(tmp_path / "store")
+    rng = np.random.default_rng(0)
+    other = s.can.assign(speed_kmh=rng.permutation(s.can["speed_kmh"].to_numpy()))
+    store.write("gps", "d1", s.df, {"fingerprint": "gps-1"})
+    store.write("can", "d1", other, {"fingerprint": "can-1"})
+    (row,) = match_store(store.root, gdir, workers=1)
+    assert row["status"] == "ok" and row["warnings"][0].startswith("CAN log dropped")
+    notes = store.manifest("matched", "d1")["notes"]
+    assert len(notes) == 1 and notes[0].startswith("CAN log dropped: it does not fit")
