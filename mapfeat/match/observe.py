@@ -35,9 +35,16 @@ __all__ = [
     "find_candidates",
     "estimate_sigma",
     "observe",
+    "read_dead_reckoning",
+    "make_steps",
+    "check_not_swapped",
     "check_extent",
     "check_speed",
     "to_datetime",
+    "thin",
+    "standing",
+    "excursions",
+    "fix_spikes",
 ]
 
 _MAD = 1.4826
