@@ -240,6 +240,7 @@ class OnlineMatcher:
         d0 = float(sigma_prior_m) / _MAD
         self._dists: deque = deque([d0] * int(sigma_window), maxlen=int(sigma_window))
         self._recent: deque = deque()  # (t, x, y) of the last 2 stop windows
+        self._sig = self._estimate_sigma()
         self._raw: deque = deque()  # (t, x, y) of the fixes near the waiting ones
         self._cand_fixes: deque = deque(maxlen=3)  # (t, x, y) of the last fixes on a road
         self._spike = None  # the newest step's fix, and how to take it out again
@@ -343,6 +344,10 @@ class OnlineMatcher:
 
     # ------------------------------------------------------------------ adding a fix
     def _sigma(self) -> float:
+        """σ_z now (m): as estimated at the last fix on a road."""
+        return self._sig
+
+    def _estimate_sigma(self) -> float:
         cfg = self.config.emission
         if cfg.sigma_z is not None:
             return float(cfg.sigma_z)
@@ -381,7 +386,7 @@ class OnlineMatcher:
             self._fixes.append(_Fix(seq, ts_us, x, y, None, None, self._seg))
             return
         self._dists.append(float(layer.dist[0, 0]))
-        sigma = self._sigma()
+        sigma = self._sig = self._estimate_sigma()
         self._drop_spike(t, x, y, sigma)
         cur = self._steps[-1] if self._steps else None
         thin = cfg.stops.thin_factor * sigma
