@@ -183,17 +183,32 @@ def main(argv: list[str] | None = None) -> int:
     write_s = time.perf_counter() - t
     ((drive, page),) = res.pages.items()
     size = os.path.getsize(page)
-    # the floor: a page that loads plotly.js and draws nothing, in the same conditions
-    floor = a.work / "plotly_only.html"
-    floor.write_text(
-        f'<!doctype html><html><head><script src="view/{res.plotly_js.name}"></script></head>'
-        "<body><p>plotly.js only</p><script>window.mapfeatView = {timing: "
-        '{script: performance.now()}}; document.body.dataset.ready = "1";</script></body></html>'
+    # the floor: a page that loads plotly.js and draws nothing; and the same drive page and
+    # floor with plotly's full bundle (what the pages used before the basic bundle)
+    from plotly.offline import get_plotlyjs
+
+    (a.work / "plotly-full.min.js").write_text(get_plotlyjs(), encoding="utf-8")
+    floor, floor_full = a.work / "plotly_only.html", a.work / "plotly_full_only.html"
+    for f, src in ((floor, f"view/{res.plotly_js.name}"), (floor_full, "plotly-full.min.js")):
+        f.write_text(
+            f'<!doctype html><html><head><script src="{src}"></script></head>'
+            "<body><p>plotly.js only</p><script>window.mapfeatView = {timing: "
+            '{script: performance.now()}}; document.body.dataset.ready = "1";</script>'
+            "</body></html>"
+        )
+    page_full = a.work / "view_full" / "drives" / page.name
+    page_full.parent.mkdir(parents=True, exist_ok=True)
+    text = page.read_text(encoding="utf-8")
+    page_full.write_text(
+        text.replace(f'src="../{res.plotly_js.name}"', 'src="../../plotly-full.min.js"', 1),
+        encoding="utf-8",
     )
-    runs, floor_runs = [], []
-    for _ in range(a.repeat):  # interleaved, so both see the same machine load
+    runs, floor_runs, full_runs, floor_full_runs = [], [], [], []
+    for _ in range(a.repeat):  # interleaved, so all see the same machine load
         runs += load_times(page, 1)
         floor_runs += load_times(floor, 1)
+        full_runs += load_times(page_full, 1)
+        floor_full_runs += load_times(floor_full, 1)
     walls = [r["wall_ms"] for r in runs]
     med = {
         k: statistics.median(r[k] for r in runs)
@@ -229,6 +244,12 @@ def main(argv: list[str] | None = None) -> int:
         "plotly_only_wall_ms": [round(r["wall_ms"]) for r in floor_runs],
         "plotly_only_cpu_ms": [round(r["cpu_ms"]) for r in floor_runs],
         "page_cpu_ms": [round(r["cpu_ms"]) for r in runs],
+        "plotly_js": res.plotly_js.name,
+        "full_bundle_page_wall_ms": [round(r["wall_ms"]) for r in full_runs],
+        "full_bundle_page_cpu_ms": [round(r["cpu_ms"]) for r in full_runs],
+        "full_bundle_only_wall_ms": [round(r["wall_ms"]) for r in floor_full_runs],
+        "full_bundle_only_cpu_ms": [round(r["cpu_ms"]) for r in floor_full_runs],
+        "full_bundle_js_bytes": len(get_plotlyjs().encode("utf-8")),
         "console_errors": sorted({e for r in runs for e in r["errors"]}),
         "machine": f"{os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.1f}",
     }
@@ -259,6 +280,8 @@ def _report(r: dict, a: argparse.Namespace) -> str:
     rows = r["rows"]
     walls = ", ".join(f"{w:,}" for w in r["load_wall_ms"])
     floor = ", ".join(f"{w:,}" for w in r["plotly_only_wall_ms"])
+    full = ", ".join(f"{w:,}" for w in r["full_bundle_page_wall_ms"])
+    floor_full = ", ".join(f"{w:,}" for w in r["full_bundle_only_wall_ms"])
     return f"""# view benchmark
 
 `.venv/bin/python benchmarks/bench_view.py --minutes {a.minutes:g} --gps-hz {a.gps_hz:g} \
@@ -280,11 +303,22 @@ feature steps, {rows["frames"]:,} frames in the store ({r["frames_shown"]} on th
 | drive page | {r["page_bytes"] / 1e6:.2f} MB (+ {r["plotly_js_bytes"] / 1e6:.1f} MB plotly.js, shared by all pages) |
 | `write_view` for the drive (read, lay out, encode, write) | {r["write_view_s"]:.1f} s |
 | load to ready, wall, median (all runs) | {r["load_median_ms"]:,} ms ({walls}) |
-| the plotly.js-only page, wall, median (all runs) | {med(r["plotly_only_wall_ms"]):,} ms ({floor}) |
-| browser CPU for the load, median | {sp["cpu_ms"]:,.0f} ms (plotly.js-only page: {med(r["plotly_only_cpu_ms"]):,} ms) |
+| the plotly.js-only page, wall, median (all runs) | {med(r["plotly_only_wall_ms"]):,.0f} ms ({floor}) |
+| browser CPU for the load, median | {sp["cpu_ms"]:,.0f} ms (plotly.js-only page: {med(r["plotly_only_cpu_ms"]):,.0f} ms) |
 | wall time split (median, ms from navigation): plotly.js loaded and page parsed / data decoded / map drawn / time panels drawn / ready | {sp["script"]:,.0f} / {sp["decoded"]:,.0f} / {sp["map"]:,.0f} / {sp["time"]:,.0f} / {sp["ready"]:,.0f} |
 | one cursor move (read-out, car, cursor line, frame) | {sp["cursor_move_ms"]:.1f} ms |
 | console errors | {len(r["console_errors"])} |
+
+The pages use plotly.js's basic bundle (`{r["plotly_js"]}`, {r["plotly_js_bytes"] / 1e6:.1f} MB: scatter,
+bar, pie and the core). The same page and floor with plotly's full bundle
+({r["full_bundle_js_bytes"] / 1e6:.1f} MB), interleaved with the runs above:
+
+| what | wall, median (all runs) | browser CPU, median |
+|---|---|---|
+| drive page, basic bundle | {r["load_median_ms"]:,} ms ({walls}) | {med(r["page_cpu_ms"]):,.0f} ms |
+| drive page, full bundle | {med(r["full_bundle_page_wall_ms"]):,.0f} ms ({full}) | {med(r["full_bundle_page_cpu_ms"]):,.0f} ms |
+| plotly.js only, basic bundle | {med(r["plotly_only_wall_ms"]):,.0f} ms ({floor}) | {med(r["plotly_only_cpu_ms"]):,.0f} ms |
+| plotly.js only, full bundle | {med(r["full_bundle_only_wall_ms"]):,.0f} ms ({floor_full}) | {med(r["full_bundle_only_cpu_ms"]):,.0f} ms |
 """
 
 

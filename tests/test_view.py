@@ -290,7 +290,7 @@ def test_a_drive_not_yet_matched_shows_its_fixes(site, written, browser):
 def test_cursor_shows_the_store_values_at_that_time(site, written, browser):
     st = Store(site["store"])
     f, can = st.read("features", "drive_000"), st.read("can", "drive_000")
-    m = st.read("matched", "drive_000")
+    m, frames = st.read("matched", "drive_000"), st.read("frames", "drive_000", columns=["ts"])
     tab = _ready(_open(browser, _page(site, "drive_000")))
     seen = set()
     for row in (f.iloc[len(f) // 5], f.iloc[len(f) // 2], f.iloc[-1]):
@@ -316,10 +316,11 @@ def test_cursor_shows_the_store_values_at_that_time(site, written, browser):
         want = row.other_roads_heading_deg
         assert (other == "") if want is None else np.allclose(json.loads(other), want)
         seen.add(tuple(sorted(vals.items())))
-        # CAN: the latest sample at or before the cursor
+        # CAN: the latest sample at or before the cursor, NULL when older than 0.2 s
         c = can[can.ts <= row.ts].iloc[-1]
         steer = tab.locator('[id="v-can:steering_deg"]').inner_text()
-        assert steer == f"{float(np.float32(c.steering_deg)):.1f}"
+        fresh = (row.ts - c.ts).total_seconds() <= 0.2
+        assert steer == (f"{float(np.float32(c.steering_deg)):.1f}" if fresh else "NULL")
         # the car sits on the route near the matched fix of that second
         car = tab.evaluate("window.mapfeatView.car")
         assert tab.locator("#car").is_visible() and tab.locator("#time-cursor").is_visible()
@@ -328,10 +329,12 @@ def test_cursor_shows_the_store_values_at_that_time(site, written, browser):
 
         gx, gy = RoadGraph.load(site["graph"]).to_xy(fix.snap_lon, fix.snap_lat)
         assert np.hypot(car["x"] - gx, car["y"] - gy) < 25.0
-        # the frame nearest the cursor (frames are 1 s apart on the page)
+        # a frame of the store, the nearest one (frames are 1 s apart on the page)
         cap = tab.inner_text("#frame-time")
+        shown = re.search(r"frame (\S+) UTC", cap).group(1)
         lag = float(re.search(r"\(([+-]?[\d.]+) s\)", cap).group(1))
-        assert abs(lag) <= 0.5
+        assert shown in set(frames.ts.dt.strftime("%H:%M:%S.%f").str[:12])
+        assert abs(lag) <= 0.5 or row.ts > frames.ts.iloc[-1]
     assert len(seen) == 3  # the read-out changed with the cursor
     assert tab.errors == []
     tab.close()
@@ -381,3 +384,32 @@ def test_play_moves_the_cursor_and_index_links_to_pages(site, written, browser):
     assert idx.url.endswith(f"drives/{EDITED}.html")
     assert idx.errors == []
     idx.close()
+
+
+def test_basic_bundle_used_only_at_the_installed_plotly_js_version(tmp_path, monkeypatch):
+    from plotly.offline import get_plotlyjs, get_plotlyjs_version
+
+    from mapfeat.view import page
+
+    v = get_plotlyjs_version()
+    name, text = page.plotly_js()
+    assert name == f"plotly-basic-{v}.min.js" and f"(basic - minified) v{v}" in text[:300]
+    other = tmp_path / "plotly-basic.min.js"
+    other.write_text("/**\n* plotly.js (basic - minified) v0.0.1\n*/\n")
+    monkeypatch.setattr(page, "BASIC_BUNDLE", other)  # another version: the full bundle
+    assert page.plotly_js() == (f"plotly-{v}.min.js", get_plotlyjs())
+    monkeypatch.setattr(page, "BASIC_BUNDLE", tmp_path / "absent.js")
+    assert page.plotly_js()[0] == f"plotly-{v}.min.js"
+
+
+def test_pages_work_with_the_full_bundle_too(site, browser, tmp_path, monkeypatch):
+    from mapfeat.view import page, write_view
+
+    monkeypatch.setattr(page, "BASIC_BUNDLE", tmp_path / "absent.js")
+    res = write_view(site["store"], site["graph"], tmp_path / "v", [EDITED], progress=False)
+    assert res.plotly_js.name.startswith("plotly-") and "basic" not in res.plotly_js.name
+    tab = _ready(_open(browser, res.pages[EDITED]))
+    drawn = tab.evaluate(DRAWN)
+    assert drawn["GPS fix (colour: prob)"]["points"] + drawn["unmatched fix"]["points"] == 60
+    assert tab.errors == []
+    tab.close()

@@ -3,7 +3,7 @@
 Layout of the output folder::
 
     OUT/index.html              the store index (drives, figures, errors)
-    OUT/plotly-<version>.min.js plotly.js, once for all pages
+    OUT/plotly-basic-<version>.min.js  plotly.js, once for all pages
     OUT/drives/<drive_id>.html  one page per drive
 
 Nothing is fetched from a network: the pages need only these files, opened from disk
@@ -17,6 +17,7 @@ import base64
 import html
 import json
 import os
+import re
 import sys
 import time
 from collections.abc import Sequence
@@ -34,7 +35,15 @@ from mapfeat.view.config import ViewConfig
 from mapfeat.view.data import DriveData, load_drive, nearby_edges, store_summary
 from mapfeat.view.figures import map_figure, time_figure
 
-__all__ = ["ViewResult", "write_view", "drive_page", "index_page", "plotly_js_name", "READOUT"]
+__all__ = [
+    "ViewResult",
+    "write_view",
+    "drive_page",
+    "index_page",
+    "plotly_js",
+    "READOUT",
+    "BASIC_BUNDLE",
+]
 
 #: Read-out rows of a drive page: (label, series, decimals, unit).
 READOUT: tuple[tuple[str, str, int, str], ...] = (
@@ -109,11 +118,41 @@ class ViewResult:
     plotly_js: Path | None = None
 
 
-def plotly_js_name() -> str:
-    """File name of the shared plotly.js (``plotly-<version>.min.js``)."""
-    from plotly.offline import get_plotlyjs_version
+#: plotly.js's "basic" bundle (scatter, bar, pie and the core: everything a page uses),
+#: shipped beside this module: a quarter of the full bundle's size, and it loads in about
+#: half the time (benchmarks/results/view.md).
+BASIC_BUNDLE = Path(__file__).with_name("plotly-basic.min.js")
 
-    return f"plotly-{get_plotlyjs_version()}.min.js"
+
+def _bundle_version(path: Path) -> str | None:
+    """The version in a plotly.js bundle's licence header (``... v4.1.1``), or None."""
+    try:
+        with open(path, encoding="utf-8") as fh:
+            head = fh.read(300)
+    except OSError:
+        return None
+    m = re.search(r"plotly\.js \(basic - minified\) v(\S+)", head)
+    return m.group(1) if m else None
+
+
+def plotly_js() -> tuple[str, str]:
+    """The shared plotly.js: ``(file name, source)``.
+
+    The basic bundle where it is present and of the same plotly.js version as the
+    installed plotly's full bundle (whose figure JSON the pages hold); otherwise the
+    full bundle that comes with plotly.
+
+    Returns
+    -------
+    (str, str)
+        ``plotly-basic-<version>.min.js`` or ``plotly-<version>.min.js``, and its text.
+    """
+    from plotly.offline import get_plotlyjs, get_plotlyjs_version
+
+    version = get_plotlyjs_version()
+    if _bundle_version(BASIC_BUNDLE) == version:
+        return f"plotly-basic-{version}.min.js", BASIC_BUNDLE.read_text(encoding="utf-8")
+    return f"plotly-{version}.min.js", get_plotlyjs()
 
 
 def _atomic_write(path: Path, data: bytes) -> None:
@@ -427,14 +466,13 @@ def write_view(
     finally:
         con.close()
     (out / "drives").mkdir(parents=True, exist_ok=True)
-    js = out / plotly_js_name()
+    name, source = plotly_js()
+    js = out / name
     earlier = read_marker(out)
     entries = {"index.html", "drives", js.name, *(earlier["entries"] if earlier else ())}
     write_marker(out, "view", entries=entries)
     if not js.is_file():
-        from plotly.offline import get_plotlyjs
-
-        _atomic_write(js, get_plotlyjs().encode("utf-8"))
+        _atomic_write(js, source.encode("utf-8"))
     res = ViewResult(index=out / "index.html", plotly_js=js)
     for d in _progress(ids) if progress else ids:
         try:
