@@ -617,6 +617,17 @@ def test_cli_evaluate_compare_and_pid_on_trained_runs(tmp_path, capsys):
     )
     assert 0 < n_c < n_s
     assert (out / "qualitative.png").stat().st_size > 1000
+    # the baselines are rows of the report's tables, fitted on the run's training drives
+    for b in ("baseline_train_mean", "baseline_persistence", "baseline_gbt_map"):
+        assert f"| `{b}` |" in text
+        assert len(m[(m.run == b) & (m.subset == "S") & (m.metric == "H")]) == 1
+    assert "### Differences with 95 % intervals" in text
+    # --truth must be a simulator output: refused before any prediction, in one line
+    capsys.readouterr()
+    rc = main([*argv, "--truth", str(tmp_path / "nosim"), "--out", str(tmp_path / "r2")])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2 and "nosim" in err[-1] and "truth" in err[-1]
+    assert not (tmp_path / "r2").exists()
 
 
 def test_pid_leaves_an_already_smooth_prediction_alone():

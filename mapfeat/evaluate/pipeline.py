@@ -793,6 +793,8 @@ def evaluate(
     for d in dirs + ([Path(pid_reference)] if pid_reference is not None else []):
         if not d.is_dir():
             raise InputError(f"{d}: run folder not found")
+    if truth is not None and not (Path(truth) / "truth").is_dir():
+        raise InputError(f"--truth {truth}: no truth/ folder (not a `mapfeat simulate` output)")
     ref_name = None
     if pid_reference is not None:
         ref = Path(pid_reference)
