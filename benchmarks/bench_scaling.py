@@ -63,7 +63,7 @@ def _table_sizes(store: Path) -> dict:
         ("frames", "frames"),
         ("matched", "matched"),
         ("route", "route"),
-        ("features", "features/v1"),
+        ("features", "features/v2"),
     ):
         p = store / folder
         if not p.is_dir():

@@ -25,6 +25,10 @@ from mapfeat.extract.features import fit_curvature, forward_max
 from mapfeat.extract.position import fix_positions, grid_positions, grid_times
 from mapfeat.extract.route import build_route, wrap_deg
 
+#: The offline extraction (positions smoothed with the whole drive): what the tests of
+#: interpolation and smoothing below check.
+OFF = ExtractConfig(mode="offline")
+
 CRS = "+proj=tmerc +lat_0=47.37 +lon_0=8.54 +k=1 +x_0=0 +y_0=0 +ellps=WGS84 +units=m +no_defs"
 
 
@@ -361,6 +365,10 @@ def test_bad_routes_and_positions_raise(corridor):
         ExtractConfig(free_flow="magic")
     with pytest.raises(ConfigError):
         ExtractConfig(curvature_half_window_m=0)
+    with pytest.raises(ConfigError, match="mode"):
+        ExtractConfig(mode="hindsight")
+    with pytest.raises(ConfigError, match="odometry"):
+        ExtractConfig(odometry="yes")
 
 
 # --------------------------------------------------------------------------- positions
@@ -469,12 +477,12 @@ def test_extract_drive_waits_before_the_give_way_not_past_it(corridor):
     can = pd.DataFrame({"ts": pd.to_datetime(ct * 1e6, unit="us", utc=True), "speed_kmh": v * 3.6})
     tt = np.arange(0, 701) * 0.1
     stop = (tt >= 12) & (tt <= 38)
-    f = extract_drive(g, m, route, can)
+    f = extract_drive(g, m, route, can, OFF)
     d = f["dist_yield_sign_m"].to_numpy()[stop]
     # the stop's median is placed 1 m before the sign; the GPS-minus-CAN residual fit
     # lets the position drift a little while standing
     assert abs(np.median(d) - 1.0) < 0.05 and np.abs(d - 1.0).max() < 0.3
-    off = extract_drive(g, m, route, can, ExtractConfig(stop_snap_m=0))
+    off = extract_drive(g, m, route, can, ExtractConfig(mode="offline", stop_snap_m=0))
     assert off["dist_yield_sign_m"].isna().to_numpy()[stop].all()  # the failure it fixes
     late = tt > 50  # driving on: the positions follow the fixes again
     np.testing.assert_allclose(f["s_m"].to_numpy()[late], off["s_m"].to_numpy()[late])
@@ -508,8 +516,9 @@ def test_extract_drive_grid_and_columns(corridor):
     e[7] = None
     m = _matched(t, e, off)
     route = pd.DataFrame({"segment": [0, 0, 0], "seq": [0, 1, 2], "edge_id": eids})
-    f = extract_drive(g, m, route)
+    f = extract_drive(g, m, route, config=OFF)
     assert list(f.columns) == list(OUTPUT_COLUMNS)
+    assert (f["free_flow_source"] == "geometry").all()
     assert set(FEATURE_COLUMNS) <= set(f.columns) and len(FEATURE_COLUMNS) == 15
     us = f["ts"].astype("int64").to_numpy()
     assert (us % 100_000 == 0).all() and (np.diff(us) == 100_000).all()
@@ -532,7 +541,7 @@ def test_extract_drive_u_turn_is_forward_along_the_route():
     off = [120.0, 150, 180, 195, 5, 40, 80, 120, 160]
     m = _matched(t, e, off)
     route = pd.DataFrame({"segment": [0, 0], "seq": [0, 1], "edge_id": g.edge_id[[fwd, back]]})
-    f = extract_drive(g, m, route)
+    f = extract_drive(g, m, route, config=OFF)
     assert (np.diff(f["s_m"]) >= 0).all()
     np.testing.assert_allclose(
         f["s_m"].iloc[::10], [120, 150, 180, 195, 205, 240, 280, 320, 360], atol=1e-6
@@ -559,7 +568,7 @@ def test_extract_drive_with_can_and_segments(corridor):
     )
     ct = np.arange(0, 101) * 0.1
     can = pd.DataFrame({"ts": pd.to_datetime(ct * 1e6, unit="us", utc=True), "speed_kmh": ct * 3.6})
-    f = extract_drive(g, matched, route, can)
+    f = extract_drive(g, matched, route, can, OFF)
     seg0 = f[f["segment"] == 0]
     tt = seg0["ts"].astype("int64").to_numpy() / 1e6
     np.testing.assert_allclose(seg0["s_m"], tt**2 / 2, atol=0.01)
@@ -567,6 +576,100 @@ def test_extract_drive_with_can_and_segments(corridor):
     assert len(seg1) == 21
     np.testing.assert_allclose(seg1["s_m"], np.linspace(0, 20, 21), atol=1e-6)
     assert list(f["segment"].unique()) == [0, 1]
+
+
+# ----------------------------------------------------------------- causal (point in time)
+def _corridor_drive(g, t, s, can_t=None, can_v=None):
+    """matched fixes at along-route ``s`` (m) on the corridor 0-1-2-3-4-5, its route and CAN."""
+    eids = g.edge_id[path(g, 0, 1, 2, 3, 4, 5)]
+    starts = np.array([0.0, 100, 180, 400, 700])
+    k = np.searchsorted(starts, s, side="right") - 1
+    m = _matched(t, eids[k], np.asarray(s) - starts[k])
+    route = pd.DataFrame({"segment": 0, "seq": np.arange(5), "edge_id": eids})
+    can = None
+    if can_t is not None:
+        can = pd.DataFrame(
+            {
+                "ts": pd.to_datetime(np.round(can_t * 1e6), unit="us", utc=True),
+                "speed_kmh": can_v * 3.6,
+            }
+        )
+    return m, route, can
+
+
+def test_causal_rows_never_see_later_fixes_or_can(corridor):
+    # 10 m/s, fixes each second, CAN at 10 Hz: the causal position is the CAN distance
+    # from the last fix (exact here); changing every fix and CAN sample after 15 s
+    # leaves the rows up to 15 s as they were, while the offline rows change
+    g = corridor
+    t = np.arange(0, 31) * 1.0
+    ct = np.round(np.arange(0, 301) * 0.1, 10)
+    m, route, can = _corridor_drive(g, t, 10 * t, ct, np.full(len(ct), 10.0))
+    f = extract_drive(g, m, route, can)
+    on = f["ts"] <= pd.Timestamp(30, unit="s", tz="UTC")
+    tt = f["ts"].astype("int64").to_numpy() / 1e6
+    np.testing.assert_allclose(f["s_m"][on], 10 * tt[on], atol=1e-6)
+    later = t > 15
+    m2, _, can2 = _corridor_drive(
+        g, t, np.where(later, 10 * t + 8.0, 10 * t), ct, np.where(ct > 15, 14.0, 10.0)
+    )
+    f2 = extract_drive(g, m2, route, can2)
+    early = f["ts"] <= pd.Timestamp(15, unit="s", tz="UTC")
+    pd.testing.assert_frame_equal(f[early], f2[f2["ts"] <= pd.Timestamp(15, unit="s", tz="UTC")])
+    assert (f2["s_m"][~early].to_numpy() != f["s_m"][~early].to_numpy()).any()
+    o1, o2 = extract_drive(g, m, route, can, OFF), extract_drive(g, m2, route, can2, OFF)
+    e1 = o1["ts"] <= pd.Timestamp(15, unit="s", tz="UTC")
+    assert (o1["s_m"][e1].to_numpy() != o2["s_m"][e1].to_numpy()).mean() > 0.3  # hindsight
+
+
+def test_causal_dead_reckons_an_outage_then_waits_for_a_fix(corridor):
+    # no fix from 10 s to 20 s: with CAN the rows go on at the CAN distance for
+    # dead_reckon_max_s (5 s), then stop until the next fix; without odometry the
+    # filter's speed carries the position
+    g = corridor
+    t = np.r_[np.arange(0, 11), np.arange(20, 31)] * 1.0
+    ct = np.round(np.arange(0, 301) * 0.1, 10)
+    m, route, can = _corridor_drive(g, t, 10 * t, ct, np.full(len(ct), 10.0))
+    f = extract_drive(g, m, route, can)
+    tt = f["ts"].astype("int64").to_numpy() / 1e6
+    assert not ((tt > 15 + 1e-6) & (tt < 20 - 1e-6)).any()
+    assert np.isclose(tt, 15.0).any() and np.isclose(tt, 20.0).any()
+    np.testing.assert_allclose(f["s_m"], 10 * tt, atol=1e-6)
+    gps_only = extract_drive(g, m, route, can, ExtractConfig(odometry=False))
+    tg = gps_only["ts"].astype("int64").to_numpy() / 1e6
+    late = tg >= 5  # after a few fixes the speed is learnt
+    assert np.abs(gps_only["s_m"].to_numpy()[late] - 10 * tg[late]).max() < 1.0
+    assert (np.diff(gps_only["s_m"].to_numpy()) >= 0).all()
+
+
+def test_causal_skips_an_outlier_fix(corridor):
+    g = corridor
+    t = np.arange(0, 31) * 1.0
+    s = 10 * t
+    s_bad = s.copy()
+    s_bad[12] += 40.0  # one fix 40 m ahead
+    ct = np.round(np.arange(0, 301) * 0.1, 10)
+    m, route, can = _corridor_drive(g, t, s_bad, ct, np.full(len(ct), 10.0))
+    f = extract_drive(g, m, route, can)
+    tt = f["ts"].astype("int64").to_numpy() / 1e6
+    np.testing.assert_allclose(f["s_m"], 10 * tt, atol=1e-6)
+
+
+def test_causal_stop_waits_before_the_give_way(corridor):
+    # the give-way scenario above, point in time: once CAN has shown the car standing
+    # for a second, the stop is placed 1 m before the sign; it stays there while standing
+    g = corridor
+    t = np.arange(0, 71) * 1.0
+    s_true = np.where(t < 10, 600 + 9.9 * t, np.where(t <= 40, 699.0, 699 + 10 * (t - 40)))
+    ct = np.round(np.arange(0, 701) * 0.1, 10)
+    v = np.where((ct >= 10) & (ct <= 40), 0.0, np.where(ct < 10, 9.9, 10.0))
+    m, route, can = _corridor_drive(g, t, s_true + 3.0, ct, v)
+    f = extract_drive(g, m, route, can)
+    tt = f["ts"].astype("int64").to_numpy() / 1e6
+    stop = (tt >= 12) & (tt <= 40)
+    np.testing.assert_allclose(f["dist_yield_sign_m"].to_numpy()[stop], 1.0, atol=1e-4)
+    off = extract_drive(g, m, route, can, ExtractConfig(stop_snap_m=0))
+    assert off["dist_yield_sign_m"].isna().to_numpy()[stop].all()
 
 
 def test_extract_drive_errors_name_the_drive(corridor):
@@ -591,8 +694,16 @@ def test_wrap_deg():
 
 
 # ------------------------------------------------------------------------ store job
+def _gps(g, t, x):
+    """A gps partition's rows: fixes at ``x`` metres east along the corridor."""
+    lon, lat = g.to_lonlat(np.asarray(x, float), np.zeros(len(x)))
+    ts = pd.to_datetime(np.round(np.asarray(t) * 1e6).astype("int64"), unit="us", utc=True)
+    return pd.DataFrame({"ts": ts, "lat": lat, "lon": lon})
+
+
 def _store_with_drives(tmp_path, g):
-    """A store with two good drives on the corridor and one with a broken route."""
+    """A store with two good drives on the corridor and one with a broken route
+    (``gps`` for the causal re-match, ``matched``/``route`` as the matcher wrote them)."""
     from mapfeat.store import Store
 
     store = Store(tmp_path / "store")
@@ -600,6 +711,7 @@ def _store_with_drives(tmp_path, g):
     for d, speed in (("00000042", 10.0), ("b", 5.0)):
         t = np.arange(0, 31) * 1.0
         s = np.minimum(speed * t, 399.0)
+        store.write("gps", d, _gps(g, 1_700_000_000 + t, s), {"fingerprint": f"g-{d}"})
         k = np.searchsorted([0, 100, 180, 400], s, side="right") - 1
         m = _matched(1_700_000_000 + t, eids[k], s - np.array([0, 100, 180])[k])
         for col, val in (("snap_lat", 47.37), ("snap_lon", 8.54), ("dist_m", 1.0), ("prob", 1.0)):
@@ -620,6 +732,7 @@ def _store_with_drives(tmp_path, g):
             }
         )
         store.write("can", d, can, {"fingerprint": f"c-{d}"})
+    store.write("gps", "bad", _gps(g, [1_700_000_000.0, 1_700_000_001.0], [0.0, 5.0]), {})
     m = _matched([1_700_000_000.0, 1_700_000_001.0], [10, 10], [0.0, 5.0])
     for col in ("snap_lat", "snap_lon", "dist_m", "prob"):
         m[col] = 0.0
@@ -645,18 +758,24 @@ def test_extract_store_idempotent_with_errors(tmp_path, corridor):
     assert status == {"00000042": "ok", "b": "ok", "bad": "error"}
     assert "999" in next(r["reason"] for r in rows if r["drive_id"] == "bad")
     f = store.read("features", "00000042")
-    assert len(f) == 301 and (f["drive_id"] == "00000042").all()
-    np.testing.assert_allclose(
-        f["s_m"].iloc[::10], np.minimum(10.0 * np.arange(31), 399.0), atol=1e-6
-    )
+    # causal (the default): up to the last fix at 30 s, then dead-reckoned while CAN is
+    # fresh (its last sample at 30 s, one second of coverage)
+    assert len(f) == 311 and (f["drive_id"] == "00000042").all()
+    np.testing.assert_allclose(f["s_m"].iloc[::10], 10.0 * np.arange(32), atol=1e-3)
     assert f["other_roads_heading_deg"].iloc[0] is not None
+    man = store.manifest("features", "00000042")
+    assert (man["mode"], man["odometry"], man["feature_version"]) == ("causal", True, "features")
+    assert man["params"]["mode"] == "causal" if "params" in man else man["inputs"]["params"]
+    assert "gps" in man["inputs"] and "matched" not in man["inputs"]
+    assert "/features/v2/drive_id=00000042/" in str(store.path("features", "00000042"))
+    assert store.drive_ids("features_offline") == []  # never mixed
     err = store.errors("extract")
     assert list(err["drive_id"]) == ["bad"]
     # a re-run skips current drives; a changed input is recomputed
     again = {r["drive_id"]: r["status"] for r in extract_store(store.root, gdir, workers=1)}
     assert again["00000042"] == "skipped" and again["b"] == "skipped"
-    m = store.read("matched", "b").drop(columns="drive_id")
-    store.write("matched", "b", m, {"fingerprint": "m-b-2"})
+    gps = store.read("gps", "b").drop(columns="drive_id")
+    store.write("gps", "b", gps, {"fingerprint": "g-b-2"})
     again = {
         r["drive_id"]: r["status"]
         for r in extract_store(store.root, gdir, drives=["b", "00000042"], workers=1)
@@ -664,9 +783,18 @@ def test_extract_store_idempotent_with_errors(tmp_path, corridor):
     assert again == {"b": "ok", "00000042": "skipped"}
     forced = extract_store(store.root, gdir, drives=["00000042"], workers=1, force=True)
     assert forced[0]["status"] == "ok"
+    # the offline version: its own table, from matched, interpolated to the last fix
+    off = extract_store(store.root, gdir, OFF, drives=["00000042"], workers=1)
+    assert off[0]["status"] == "ok"
+    fo = store.read("features_offline", "00000042")
+    assert len(fo) == 301 and store.manifest("features_offline", "00000042")["mode"] == "offline"
+    np.testing.assert_allclose(fo["s_m"].iloc[::10], 10.0 * np.arange(31), atol=1e-6)
+    assert "/features/v2_offline/" in str(store.path("features_offline", "00000042"))
     con = open_store(store.root)
-    n = con.execute("select count(*) from features where drive_id = '00000042'").fetchone()[0]
-    assert n == 301
+    q = "select count(*) from {} where drive_id = '00000042'"
+    assert con.execute(q.format("features")).fetchone()[0] == 311
+    assert con.execute(q.format("samples")).fetchone()[0] == 311
+    assert con.execute(q.format("features_offline")).fetchone()[0] == 301
 
 
 def test_extract_store_fleet_free_flow_leaves_the_drive_out(tmp_path, corridor):
@@ -681,6 +809,9 @@ def test_extract_store_fleet_free_flow_leaves_the_drive_out(tmp_path, corridor):
     fb = store.read("features", "b")
     on_first = fa["edge_id"] == 10
     np.testing.assert_allclose(fa.loc[on_first, "free_flow_speed_kmh"], 18.0, rtol=1e-5)
+    assert (fa.loc[on_first, "free_flow_source"] == "fleet").all()
+    n_fleet = int((fa["free_flow_source"] == "fleet").sum())
+    assert store.manifest("features", "00000042")["free_flow_rows"]["fleet"] == n_fleet
     np.testing.assert_allclose(fb.loc[fb["edge_id"] == 10, "free_flow_speed_kmh"], 36.0, rtol=1e-5)
     # an edge only one drive reached falls back to the geometric value (the limit)
     last = fa["edge_id"] == fa["edge_id"].iloc[-1]
@@ -689,6 +820,7 @@ def test_extract_store_fleet_free_flow_leaves_the_drive_out(tmp_path, corridor):
         np.testing.assert_allclose(
             fa.loc[last, "free_flow_speed_kmh"], fa.loc[last, "speed_limit_kmh"]
         )
+        assert (fa.loc[last, "free_flow_source"] == "geometry").all()
 
 
 def test_cli_extract(tmp_path, corridor, capsys):
@@ -713,6 +845,12 @@ def test_cli_extract(tmp_path, corridor, capsys):
     rc = main(["extract", "--graph", str(gdir), "--store", str(store.root), "--workers", "1"])
     assert rc == 1  # the bad drive failed, the others were current
     assert "drive bad" in capsys.readouterr().err
+    argv = ["extract", "--graph", str(gdir), "--store", str(store.root), "--workers", "1"]
+    rc = main([*argv, "--drives", "b", "--mode", "offline", "--odometry", "off"])
+    assert rc == 0 and "table features_offline" in capsys.readouterr().err
+    assert store.drive_ids("features_offline") == ["b"]
+    man = store.manifest("features_offline", "b")
+    assert (man["mode"], man["odometry"], man["inputs"]["can"]) == ("offline", False, None)
     rc = main(["extract", "--graph", str(tmp_path / "nope"), "--store", str(store.root)])
     err = capsys.readouterr().err.strip().splitlines()
     assert (
@@ -839,7 +977,7 @@ def test_match_and_extract_on_helsinki_against_truth(shared_data):
         route = _walk(g, 2500.0, rng)
         truth, trace, can, xy = _drive_along(g, route, rng, 1_700_000_000 + 10_000 * k)
         res = match_trace(g, trace)
-        f = extract_drive(g, res.matched, res.route, can).merge(xy, on="ts")
+        f = extract_drive(g, res.matched, res.route, can, OFF).merge(xy, on="ts")
         err = np.full(len(f), np.inf)
         for seg in f["segment"].unique():
             rr = res.route[res.route["segment"] == seg].sort_values("seq")
@@ -871,7 +1009,7 @@ def test_route_heading_segment_and_chord(four_way):
 
 # ------------------------------------------------------------------ simulator truth
 @pytest.fixture(scope="module")
-def sim_vs_truth(tmp_path_factory):
+def sim_modes(tmp_path_factory):
     """End to end on the simulator: noisy 1 Hz GPS (white noise, bias, outages,
     outliers) + CAN -> match -> extract, against ``truth/<drive>/features.parquet``.
 
@@ -891,17 +1029,46 @@ def sim_vs_truth(tmp_path_factory):
     )
     g = build_graph(out / "town.osm")
     preds, truths = [], []
+    from mapfeat.extract.causal import causal_matched
+
+    preds = {"offline": [], "causal": []}
     for d in sorted((out / "drives").iterdir()):
-        res = match_trace(g, read_gps(d / "gps.csv").df)
-        f = extract_drive(g, res.matched, res.route, read_can(d / "can.csv").df)
+        gps, can = read_gps(d / "gps.csv").df, read_can(d / "can.csv").df
+        res = match_trace(g, gps)
         t = pd.read_parquet(out / "truth" / d.name / "features.parquet")
         t["ts"] = pd.to_datetime(t["ts"], utc=True)
-        k = f.merge(t[["ts", "edge_id"]], on="ts", suffixes=("", "_t"))
-        preds.append(
-            k[k["edge_id"] == k["edge_id_t"]].drop(columns="edge_id_t").assign(drive_id=d.name)
-        )
+        for mode, m in (("offline", res.matched), ("causal", causal_matched(g, gps))):
+            f = extract_drive(g, m, res.route, can, ExtractConfig(mode=mode))
+            k = f.merge(t[["ts", "edge_id"]], on="ts", suffixes=("", "_t"))
+            preds[mode].append(
+                k[k["edge_id"] == k["edge_id_t"]].drop(columns="edge_id_t").assign(drive_id=d.name)
+            )
         truths.append(t.assign(drive_id=d.name).drop(columns=["s_graph_m"], errors="ignore"))
-    return pd.concat(preds, ignore_index=True), pd.concat(truths, ignore_index=True)
+    truth = pd.concat(truths, ignore_index=True)
+    return {mode: (pd.concat(p, ignore_index=True), truth) for mode, p in preds.items()}
+
+
+@pytest.fixture(scope="module")
+def sim_vs_truth(sim_modes):
+    """The offline extraction of :func:`sim_modes`."""
+    return sim_modes["offline"]
+
+
+def test_simulate_causal_extract_against_truth(sim_modes):
+    # the point-in-time positions (online matcher at lag 0, forward filter) meet the
+    # same targets on this sample, with a looser bound on the distances ahead
+    from mapfeat.extract.compare import compare_features
+
+    pred, truth = sim_modes["causal"]
+    assert len(pred) > 0.9 * len(truth)
+    c = compare_features(pred, truth)
+    assert c["speed_limit_equal"] >= 0.99 and c["turn_number_equal"] >= 0.95
+    for x in (1, 5, 10, 20, 50):
+        assert c[f"future_heading_{x}m_mae_deg"] <= 4.0, x
+    for col in ("dist_intersection_m", "dist_traffic_light_m", "dist_pedestrian_crossing_m"):
+        if not np.isnan(c[f"{col}_mae_m"]):
+            assert c[f"{col}_median_m"] <= 3.0, (col, c[f"{col}_median_m"])
+            assert c[f"{col}_mae_m"] <= 6.0, (col, c[f"{col}_mae_m"])
 
 
 def test_simulate_match_extract_against_truth(sim_vs_truth):

@@ -202,7 +202,7 @@ def test_a_finished_job_sweeps_dead_writers_temp_files_of_current_drives(stores,
     shutil.copytree(stores["clean"], store)
     d = Store(store).drive_ids("features")[0]
     dead, live = _writer_temp_names()
-    left = {t: store / t / f"drive_id={d}" / dead for t in ("matched", "route", "features/v1")}
+    left = {t: store / t / f"drive_id={d}" / dead for t in ("matched", "route", "features/v2")}
     for p in left.values():
         p.write_bytes(b"PAR1 killed mid-write")
     alive = left["route"].with_name(live)

@@ -34,7 +34,7 @@ N_DRIVES = 6
 TABLES = {
     "matched": ("matched", ["drive_id", "ts"]),
     "route": ("route", ["drive_id", "segment", "seq"]),
-    "features": ("features/v1", ["drive_id", "ts"]),
+    "features": ("features/v2", ["drive_id", "ts"]),
 }
 
 

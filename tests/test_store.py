@@ -74,7 +74,15 @@ def test_schema_files_load_and_features_are_spec():
         assert schema.names == [f["name"] for f in doc["fields"]]
         assert schema.field("drive_id").type == pa.string()
     feats = load_schema("features")
-    assert feats.names == ["drive_id", "ts", "segment", "s_m", "edge_id", *SPEC_FEATURES]
+    assert feats.names == [
+        "drive_id",
+        "ts",
+        "segment",
+        "s_m",
+        "edge_id",
+        *SPEC_FEATURES,
+        "free_flow_source",
+    ]
     assert feats.field("turn_number").type == pa.int16()
     assert feats.field("other_roads_heading_deg").type == pa.list_(pa.float32())
     assert feats.field("ts").type == pa.timestamp("us", tz="UTC")
@@ -88,7 +96,7 @@ def test_relative_store_root_writes_reads_and_records_errors(tmp_path, monkeypat
     store = Store("rel/st")
     df = _features(3)
     path = store.write("features", "d1", df, {"fingerprint": "fp"})
-    assert path.resolve() == (tmp_path / "rel/st/features/v1/drive_id=d1/part-0.parquet")
+    assert path.resolve() == (tmp_path / "rel/st/features/v2/drive_id=d1/part-0.parquet")
     assert len(store.read("features", "d1")) == 3
     store.record_error("ingest", "d2", "bad file")
     assert store.errors("ingest")["drive_id"].tolist() == ["d2"]
@@ -101,7 +109,7 @@ def test_write_read_roundtrip(tmp_path):
     df["edge_id"] = pd.array([7, None, 7, 8, 8], dtype="Int64")
     df["turn_number"] = [1, 1, 0, 2, 2]
     path = store.write("features", "00000042", df.iloc[::-1], {"fingerprint": "fp1"})
-    assert path == tmp_path / "st/features/v1/drive_id=00000042/part-0.parquet"
+    assert path == tmp_path / "st/features/v2/drive_id=00000042/part-0.parquet"
     # the file itself: zstd, drive_id inside as a string, sorted by ts, schema embedded
     meta = pq.ParquetFile(path).metadata
     assert meta.row_group(0).column(0).compression == "ZSTD"
@@ -595,14 +603,14 @@ def test_store_readable_without_mapfeat(tmp_path):
         "read_parquet('{}/*/part-0.parquet', hive_partitioning = true, "
         "hive_types = {{'drive_id': VARCHAR}}, union_by_name = true)"
     )
-    con.execute(f"CREATE VIEW features AS SELECT * FROM {src.format(tmp_path / 'features/v1')}")
+    con.execute(f"CREATE VIEW features AS SELECT * FROM {src.format(tmp_path / 'features/v2')}")
     con.execute(f"CREATE VIEW can AS SELECT * FROM {src.format(tmp_path / 'can')}")
     rows = con.execute(
         "SELECT f.drive_id, count(c.steering_deg) FROM features f ASOF LEFT JOIN can c "
         "ON f.drive_id = c.drive_id AND f.ts >= c.ts GROUP BY 1 ORDER BY 1"
     ).fetchall()
     assert rows == [("00000042", 4), ("7", 4)]
-    feats = ds.dataset(tmp_path / "features" / "v1", format="parquet", partitioning=None)
+    feats = ds.dataset(tmp_path / "features" / "v2", format="parquet", partitioning=None)
     df = feats.to_table().to_pandas()
     assert sorted(df["drive_id"].unique()) == ["00000042", "7"]
     assert str(df["ts"].dtype) == "datetime64[us, UTC]"
@@ -946,6 +954,6 @@ def test_s3_uri_builds_s3_globs():
 
     r = RemoteRoot("s3://bucket/prefix/?region=us-east-1")
     assert r.fs.type_name == "s3" and not r.atomic_rename
-    assert _glob(r, "features") == "'s3://bucket/prefix/features/v1/*/part-0.parquet'"
+    assert _glob(r, "features") == "'s3://bucket/prefix/features/v2/*/part-0.parquet'"
     assert _glob(r, "errors") == "'s3://bucket/prefix/errors/*/*/part-0.parquet'"
     assert r.uri_of("gps/x") == "s3://bucket/prefix/gps/x?region=us-east-1"

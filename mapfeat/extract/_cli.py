@@ -31,11 +31,26 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--store", required=True, metavar="STORE", help="feature store")
     add_batch_arguments(parser, redo="recompute drives that are current")
     parser.add_argument(
+        "--mode",
+        choices=("causal", "offline"),
+        default="causal",
+        help="causal (default): point-in-time features, a row at t from the logs up to t "
+        "(the 'features' table); offline: positions smoothed with the whole drive (the "
+        "'features_offline' table)",
+    )
+    parser.add_argument(
+        "--odometry",
+        choices=("on", "off"),
+        default="on",
+        help="use CAN speed for the position between fixes (default on)",
+    )
+    parser.add_argument(
         "--free-flow",
         choices=("geometry", "fleet"),
-        default="geometry",
-        help="free-flow speed from road geometry and class, or the median speed of the "
-        "store's other drives per edge (leave-one-out)",
+        default="fleet",
+        help="free-flow speed: the median speed of the store's other drives per edge "
+        "(leave-one-out; road geometry where they have too few samples; the default), or "
+        "road geometry and the limit everywhere",
     )
 
 
@@ -71,10 +86,10 @@ def run(args: argparse.Namespace) -> int:
         0 when every drive is done, 1 when some failed (see the ``errors`` table).
     """
     from mapfeat.extract.config import ExtractConfig
-    from mapfeat.extract.store_job import _check, extract_store
+    from mapfeat.extract.store_job import _check, extract_store, feature_table
 
     drives = batch_drives(args)
-    config = ExtractConfig(free_flow=args.free_flow)
+    config = ExtractConfig(mode=args.mode, odometry=args.odometry == "on", free_flow=args.free_flow)
     with _ray_address(args.ray_address):
         rows = extract_store(
             args.store,
@@ -90,7 +105,7 @@ def run(args: argparse.Namespace) -> int:
     n_rows = sum(int(r.get("rows", 0)) for r in rows)
     print(
         f"extract: {counts['ok']} drives done ({n_rows} rows), {counts['skipped']} current, "
-        f"{counts['error']} failed",
+        f"{counts['error']} failed; table {feature_table(config)}",
         file=sys.stderr,
     )
     for r in rows:

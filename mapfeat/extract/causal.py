@@ -125,7 +125,7 @@ class _Filter:
 
     def __init__(self, k: int, s: float, v: float, r: float) -> None:
         self.k, self.s, self.v = k, s, v
-        self.P = np.diag([r, 25.0])
+        self.P = np.diag([r, 100.0])
 
     def predict_can(self, ds: float, v: float, dt: float, drift: float) -> None:
         self.s += ds
@@ -202,7 +202,10 @@ def _run_filter(
     q = cfg.accel_sigma_mps2**2
     tr = _Track([], [], [], [], [])
     st: _Filter | None = None
-    last_k, last_s, t_last, run_last = -1, -np.inf, -np.inf, None
+    # the last fix used (route, position, time, online segment) and the time the state
+    # is predicted to (a skipped fix moves the latter only)
+    last_k, last_s, t_used, run_last = -1, -np.inf, -np.inf, None
+    t_state = -np.inf
     rejects, group = 0, 0
     for i in range(len(t_fix)):
         lst = occ.get(int(e_fix[i]))
@@ -216,18 +219,21 @@ def _run_filter(
                 max(float(off_fix[i]), 0.0), R.edge_start[p + 1] - R.edge_start[p]
             )
             cands.append((k, float(z)))
-        alive = st is not None and ti - t_last <= cfg.dead_reckon_max_s and run_fix[i] == run_last
+        alive = st is not None and ti - t_used <= cfg.dead_reckon_max_s and run_fix[i] == run_last
         if not alive:
             st = None
-        can_ok = odo is not None and bool(odo.covers(np.array([t_last]), np.array([ti]))[0])
+        can_ok = odo is not None and bool(odo.covers(np.array([t_state]), np.array([ti]))[0])
+        standing = False
         if st is not None:
-            dt = ti - t_last
+            dt = ti - t_state
             if can_ok:
-                ds = float(odo.distance(np.array([ti]))[0] - odo.distance(np.array([t_last]))[0])
+                ds = float(odo.distance(np.array([ti]))[0] - odo.distance(np.array([t_state]))[0])
                 v_now = float(odo.v[odo.last(np.array([ti]))[0]])
+                standing = odo.standing(ti, dt)
                 st.predict_can(ds, v_now, dt, cfg.odometry_drift)
             else:
                 st.predict_cv(dt, q)
+            t_state = ti
         where = _place(cands, st, last_k, last_s, cfg.gate_m)
         if where is None:
             continue
@@ -241,17 +247,17 @@ def _run_filter(
                     continue  # the prediction stands; this fix is an outlier
                 restart = True
         if restart:
-            v0 = (
-                float(odo.v[odo.last(np.array([ti]))[0]])
-                if odo is not None and odo.fresh(np.array([ti]))[0]
-                else 0.0
-            )
+            if odo is not None and odo.fresh(np.array([ti]))[0]:
+                v0 = float(odo.v[odo.last(np.array([ti]))[0]])
+            elif k == last_k and ti > t_used:  # back after an outage: its mean speed
+                v0 = float(np.clip((z - last_s) / (ti - t_used), 0.0, 70.0))
+            else:
+                v0 = 0.0
             st = _Filter(k, z, v0, r)
+            t_state = ti
             group += 1
-        else:
-            standing = can_ok and odo.standing(ti, ti - t_last)
-            if not standing:  # while CAN says the car stands, fixes do not move it
-                st.update(z, r)
+        elif not standing:  # while CAN says the car stands, fixes do not move it
+            st.update(z, r)
         rejects = 0
         if odo is not None and odo.standing(ti, MIN_STOP_S):
             snapped = _snap_stop(st.s, stop_s[st.k], cfg.stop_snap_m, cfg.stop_gap_m)
@@ -259,7 +265,7 @@ def _run_filter(
                 st.s = snapped
                 group += 1  # the one step back allowed: the stop is before the node
         st.s = min(max(st.s, 0.0), routes[st.k].length)
-        last_k, last_s, t_last, run_last = st.k, st.s, ti, run_fix[i]
+        last_k, last_s, t_used, run_last = st.k, st.s, ti, run_fix[i]
         tr.t.append(ti)
         tr.k.append(st.k)
         tr.s.append(st.s)

@@ -1,11 +1,14 @@
 """Batch extraction over a feature store (``mapfeat extract``).
 
-Every drive with a ``matched`` and a ``route`` partition gets a ``features`` partition
-(``features/v1/drive_id=<id>/``). A drive is skipped when its partition was written from
-the same inputs: the fingerprints of its ``matched``, ``route`` and ``can`` partitions,
-the graph files, the configuration and the code version (and, for ``free_flow="fleet"``,
-the fingerprints of every drive's ``matched`` and ``can``, which the leave-one-out fleet
-speeds depend on). A failing drive becomes a row of the ``errors`` table (stage
+Every drive with a ``matched`` and a ``route`` partition gets a feature partition of the
+version its mode writes: ``features`` (``features/v2/drive_id=<id>/``, the point-in-time
+version: ``mode="causal"``, its fixes matched again by the online matcher at lag 0 from
+the drive's ``gps``) or ``features_offline`` (``features/v2_offline/``, ``mode="offline"``,
+from ``matched``). A drive is skipped when its partition was written from the same
+inputs: the fingerprints of its ``gps`` (causal) or ``matched`` (offline), ``route`` and
+``can`` partitions, the graph files, the configuration (mode and odometry included) and
+the code version (and, for ``free_flow="fleet"``, the fingerprints of every drive's
+``matched`` and ``can``, which the leave-one-out fleet speeds depend on). A failing drive becomes a row of the ``errors`` table (stage
 ``extract``) and never stops the others.
 """
 
@@ -24,10 +27,31 @@ from mapfeat._codehash import stage_code
 from mapfeat.errors import ExtractError, InputError, StoreError
 from mapfeat.extract.config import ExtractConfig
 
-__all__ = ["extract_store", "fleet_samples", "fleet_edge_speeds", "STAGE"]
+__all__ = ["extract_store", "fleet_samples", "fleet_edge_speeds", "feature_table", "STAGE"]
 
 #: Stage name of this job in the store's ``errors`` table.
 STAGE = "extract"
+
+
+def feature_table(config: ExtractConfig) -> str:
+    """The store table (feature version) a configuration writes: ``features`` for the
+    causal mode, ``features_offline`` for the offline one (never mixed)."""
+    return "features" if config.mode == "causal" else "features_offline"
+
+
+def _match_config(store, drive_id: str):
+    """The matcher configuration the drive's ``matched`` was computed with (lineage),
+    for the causal re-match; the defaults where it is not recorded or not readable."""
+    from mapfeat.errors import ConfigError
+    from mapfeat.match import MatchConfig
+
+    params = (store.manifest("matched", drive_id) or {}).get("params")
+    if isinstance(params, dict):
+        try:
+            return MatchConfig.from_dict(params, where=f"matched/drive_id={drive_id}")
+        except ConfigError:
+            pass
+    return MatchConfig()
 
 
 def _part_fp(store, table: str, drive_id: str) -> str | None:
@@ -172,14 +196,17 @@ def _make_state(
 
 
 def _inputs(store, drive_id: str, state: dict) -> dict:
+    causal = state["config"].mode == "causal"
     inputs = {
-        "matched": _part_fp(store, "matched", drive_id),
+        ("gps" if causal else "matched"): _part_fp(store, "gps" if causal else "matched", drive_id),
         "route": _part_fp(store, "route", drive_id),
-        "can": _part_fp(store, "can", drive_id),
+        "can": _part_fp(store, "can", drive_id) if state["config"].odometry else None,
         "graph": state["graph_info"],
         "params": state["config"].to_dict(),
         "code": stage_code("extract"),
     }
+    if causal:
+        inputs["match_params"] = _match_config(store, drive_id).to_dict()
     if state["config"].free_flow == "fleet":
         inputs["fleet"] = state["fleet_fp"]
     return inputs
@@ -194,11 +221,20 @@ def _task(state: dict, drive_id: str) -> dict:
             f"matched/route are stale (computed from inputs since {', '.join(stale)}): "
             "run `mapfeat match` first"
         )
+    table = feature_table(config)
+    if config.mode == "causal" and drive_id not in state["have_gps"]:
+        raise ExtractError("no gps partition: the causal mode matches the fixes again")
     inputs = _inputs(store, drive_id, state)
     fp = store.fingerprint(inputs)
-    if not state["force"] and store.is_current("features", drive_id, fp):
+    if not state["force"] and store.is_current(table, drive_id, fp):
         return {"drive_id": drive_id, "status": "skipped"}
-    matched = store.read("matched", drive_id)
+    if config.mode == "causal":  # every fix matched from the fixes up to it only
+        from mapfeat.extract.causal import causal_matched
+
+        gps = store.read("gps", drive_id)
+        matched = causal_matched(graph, gps, _match_config(store, drive_id))
+    else:
+        matched = store.read("matched", drive_id)
     route = store.read("route", drive_id)
     can = store.read("can", drive_id, columns=["ts", "speed_kmh"]) if inputs["can"] else None
     edge_ff = None
@@ -216,12 +252,19 @@ def _task(state: dict, drive_id: str) -> dict:
     df = extract_drive(
         graph, matched, route, can, config, edge_free_flow_kmh=edge_ff, drive_id=drive_id
     )
-    store.write(
-        "features",
-        drive_id,
-        df,
-        {"fingerprint": fp, "inputs": inputs, "graph_dir": state["graph_dir"]},
-    )
+    lineage = {
+        "fingerprint": fp,
+        "inputs": inputs,
+        "graph_dir": state["graph_dir"],
+        "feature_version": table,
+        "mode": config.mode,
+        "odometry": config.odometry,
+        "free_flow": config.free_flow,
+        "free_flow_rows": {
+            src: int((df["free_flow_source"] == src).sum()) for src in ("fleet", "geometry")
+        },
+    }
+    store.write(table, drive_id, df, lineage)
     store.clear_error(STAGE, drive_id)
     return {"drive_id": drive_id, "status": "ok", "rows": len(df)}
 
@@ -244,7 +287,9 @@ def extract_store(
     graph_dir
         The graph folder the drives were matched on.
     config
-        Extraction parameters (``free_flow="fleet"`` for fleet free-flow speeds).
+        Extraction parameters: ``mode`` picks the feature version written (``causal``:
+        ``features``; ``offline``: ``features_offline``), ``free_flow`` the fleet or
+        geometric free-flow speed.
     drives
         Drive ids to process; default every drive with ``matched`` and ``route``.
     engine
@@ -276,11 +321,10 @@ def extract_store(
     graph_dir = os.fspath(graph_dir) if is_uri(os.fspath(graph_dir)) else Path(graph_dir)
     check_graph_folder(graph_dir)
     matched = set(store.drive_ids("matched")) & set(store.drive_ids("route"))
-    for d in store.drive_ids("features"):  # computed from a match that is gone: remove
-        if d not in matched and any(
-            s.endswith("(gone)") for s in store.stale_inputs("features", d)
-        ):
-            store.remove("features", d)
+    table = feature_table(config)
+    for d in store.drive_ids(table):  # computed from a match that is gone: remove
+        if d not in matched and any(s.endswith("(gone)") for s in store.stale_inputs(table, d)):
+            store.remove(table, d)
     if drives is None:
         if not matched:
             raise InputError(f"{store.root}: no matched drives (run `mapfeat match` first)")
@@ -298,6 +342,7 @@ def extract_store(
         "graph_info": graph_digest(graph_dir),
         "graph_dir": os.fspath(graph_dir),
         "force": bool(force),
+        "have_gps": set(store.drive_ids("gps")) if config.mode == "causal" else set(),
     }
     tmpdir = None
     fleet_path = None
@@ -324,7 +369,7 @@ def extract_store(
         if tmpdir is not None:
             shutil.rmtree(tmpdir, ignore_errors=True)
     for d in todo:  # every worker is gone now: temp files of one killed mid-write can go
-        store.sweep_temp("features", d)
+        store.sweep_temp(table, d)
     for row in rows:
         if row.get("status") == "error":
             try:

@@ -118,6 +118,8 @@ def schema_path(table: str) -> Path:
     """Path of the schema file of ``table``."""
     if not re.fullmatch(r"[a-z][a-z0-9_]*", table or ""):
         raise SchemaError(f"invalid table name {table!r}")
+    if table == "features_offline":  # a feature version of its own, same schema
+        table = "features"
     return SCHEMA_DIR / f"{table}.json"
 
 

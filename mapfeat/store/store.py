@@ -80,6 +80,7 @@ _SORT_KEYS: dict[str, list[str]] = {
     "matched": ["ts"],
     "route": ["segment", "seq"],
     "features": ["ts"],
+    "features_offline": ["ts"],
     "errors": ["ts"],
 }
 _NULLABLE_INT = {

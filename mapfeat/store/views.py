@@ -6,7 +6,8 @@ a string) and ``union_by_name=true`` where the files' schemas differ (older file
 a newer nullable column read as NULL). A table without data yet is an empty view with its
 schema's columns and types.
 
-``samples`` is ``features`` ASOF-joined per drive with the latest CAN sample at or before
+``features`` reads the point-in-time (causal) feature version, ``features_offline`` the
+offline one; ``samples`` is ``features`` ASOF-joined per drive with the latest CAN sample at or before
 ``ts`` (``steering_deg``, ``speed_kmh``, ``can_ts``; NULL when that sample is older than
 ``can_tolerance_s``, default 0.2 s) and with the latest camera frame at or before ``ts``
 (``frame_ts``; NULL when older than ``frame_tolerance_s``, default 1.0 s). The scenario
@@ -57,8 +58,10 @@ SCENARIOS: dict[str, str] = {
     "scenario_c": "dist_intersection_m < 20",
 }
 
+#: Feature versions beside ``features`` with a view of their own (same schema).
+FEATURE_VERSION_VIEWS: tuple[str, ...] = ("features_offline",)
 #: Every view ``open_store`` creates.
-VIEWS: tuple[str, ...] = (*TABLES, "samples", *SCENARIOS)
+VIEWS: tuple[str, ...] = (*TABLES, *FEATURE_VERSION_VIEWS, "samples", *SCENARIOS)
 
 
 def _q(name: str) -> str:
@@ -183,7 +186,7 @@ def _table_sql(con, root: Path | RemoteRoot, table: str, files: list[str] | None
 #: Tables whose partitions record the partitions they were computed from (manifest
 #: ``inputs``): a drive whose recorded input is gone or left out is left out of the
 #: derived view too, so ``samples`` never shows a drive without its inputs.
-_DERIVED = ("matched", "route", "features")
+_DERIVED = ("matched", "route", "features", "features_offline")
 
 
 def _recorded_inputs(con, root, files: list[str]) -> dict[str, list[str]]:
@@ -230,7 +233,7 @@ def _view_sqls(
     kept: dict[str, set[str]] = {}
     sqls: dict[str, str] = {}
     left_out: list[tuple[str, str, str, bool]] = []
-    for table in TABLES:
+    for table in (*TABLES, *FEATURE_VERSION_VIEWS):
         parts = _partitions(root, table)
         drop: dict[str, tuple[str, str, bool]] = {}  # path -> (drive, why, damaged)
         for drive, path in parts:
@@ -354,7 +357,7 @@ def create_views(
     sqls, have, left_out = _view_sqls(con, root, verify)
     quarantined = {("quarantine_" + t, d) for t, d in _quarantined(root)}
     sqls["errors"] = _errors_sql(sqls["errors"], left_out, quarantined)
-    for table in TABLES:
+    for table in (*TABLES, *FEATURE_VERSION_VIEWS):
         con.execute(f"CREATE OR REPLACE VIEW {table} AS {sqls[table]}")
     can_us = max(1, int(round(float(can_tolerance_s) * 1e6)))
     frame_us = max(1, int(round(float(frame_tolerance_s) * 1e6)))
@@ -537,7 +540,8 @@ def open_store(
     -------
     duckdb.DuckDBPyConnection
         Connection with the views ``gps``, ``can``, ``frames``, ``matched``, ``route``,
-        ``features``, ``errors``, ``samples``, ``scenario_a``, ``scenario_b``,
+        ``features`` (the point-in-time version), ``features_offline`` (the offline
+        version), ``errors``, ``samples``, ``scenario_a``, ``scenario_b``,
         ``scenario_c``; session time zone UTC.
     """
     import duckdb
