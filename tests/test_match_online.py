@@ -260,6 +260,7 @@ def test_buffers_stay_bounded_over_a_long_drive():
     assert df["fixes"].max() <= lag * 5 + 2
     assert df["steps"].max() <= (lag + 3.0) * 5 + 2
     assert df["recent"].max() <= 6.0 * 5 + 2
+    assert df["raw"].max() <= (lag + 3.0) * 5 + 2 and df["near"].max() <= (lag + 3.0) * 5 + 2
     assert df["sigma"].max() <= 300 and df["segments"].max() == 1
     # flat: the last 10 minutes need no more than the first 10
     first, last = df.iloc[:600].max(), df.iloc[-600:].max()

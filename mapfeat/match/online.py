@@ -156,17 +156,35 @@ class _Step:
         self.stop = False  # a stop: observed at its fixes' mean position
 
 
+class _Layer1:
+    """A step's candidates in the shape of a one-row layer (for :meth:`_Fix.thin`)."""
+
+    def __init__(self, st) -> None:
+        self.edge, self.offset, self.dist = st.edge[None], st.offset[None], st.dist[None]
+
+
 class _Fix:
     """A fix waiting for its lag."""
 
-    __slots__ = ("seq", "ts", "x", "y", "step", "layer", "seg", "thinned")
+    __slots__ = ("seq", "ts", "x", "y", "step", "seg", "thinned", "t", "cand")
 
-    def __init__(self, seq, ts, x, y, step, layer, seg, thinned=False) -> None:
-        self.seq, self.ts, self.x, self.y = seq, ts, x, y
+    def __init__(self, seq, ts, x, y, step, layer, seg, thinned=False, t=0.0) -> None:
+        self.seq, self.ts, self.x, self.y, self.t = seq, ts, x, y, t
         self.step = step  # the step deciding it (its own, or the one it was thinned to)
-        self.layer = layer  # its own candidates (a thinned fix is placed with them)
         self.seg = seg
-        self.thinned = thinned
+        self.thinned = False
+        self.cand = None
+        if thinned:
+            self.thin(layer)
+
+    def thin(self, layer) -> None:
+        """Make it a thinned fix, placed with its own candidates: edge -> (offset, d)."""
+        self.thinned = True
+        self.cand = {
+            int(e): (float(o), float(d))
+            for e, o, d in zip(layer.edge[0], layer.offset[0], layer.dist[0], strict=True)
+            if e >= 0
+        }
 
 
 class OnlineMatcher:
@@ -242,6 +260,7 @@ class OnlineMatcher:
         self._recent: deque = deque()  # (t, x, y) of the last 2 stop windows
         self._sig = self._estimate_sigma()
         self._raw: deque = deque()  # (t, x, y) of the fixes near the waiting ones
+        self._near: deque = deque()  # thinned fixes near the waiting ones (smoothing)
         self._cand_fixes: deque = deque(maxlen=3)  # (t, x, y) of the last fixes on a road
         self._spike = None  # the newest step's fix, and how to take it out again
         self._devs: deque = deque(maxlen=int(sigma_window))  # β estimate (beta=None)
@@ -263,13 +282,15 @@ class OnlineMatcher:
         """Sizes of the internal buffers (for monitoring memory): ``steps`` (trellis
         layers), ``fixes`` (fixes waiting for their lag), ``sigma`` (distances of the
         σ_z estimate), ``recent`` (positions of the stop test), ``raw`` (positions of
-        the speed estimate), ``segments`` (break reasons kept)."""
+        the speed estimate), ``near`` (thinned fixes of the smoothing), ``segments``
+        (break reasons kept)."""
         return {
             "steps": len(self._steps),
             "fixes": len(self._fixes),
             "sigma": len(self._dists),
             "recent": len(self._recent),
             "raw": len(self._raw),
+            "near": len(self._near),
             "segments": len(self._reasons),
         }
 
@@ -400,7 +421,9 @@ class OnlineMatcher:
             # Krumm's pre-filter, as offline), or the car stands at a stop already
             # observed; decided with that step
             cur.pending += 1
-            self._fixes.append(_Fix(seq, ts_us, x, y, cur, layer, cur.seg, thinned=True))
+            fix = _Fix(seq, ts_us, x, y, cur, layer, cur.seg, thinned=True, t=t)
+            self._fixes.append(fix)
+            self._near.append(fix)
             return
         sx, sy, slayer = x, y, layer
         if standing and not self._gap:
@@ -418,7 +441,7 @@ class OnlineMatcher:
         self._link(cur, step, sigma)
         step.pending = 1
         self._steps.append(step)
-        fix = _Fix(seq, ts_us, x, y, step, layer, step.seg)
+        fix = _Fix(seq, ts_us, x, y, step, layer, step.seg, t=t)
         self._fixes.append(fix)
         self._spike = (fix, undo)
         self._gap = False
@@ -453,6 +476,7 @@ class OnlineMatcher:
             )
         ):
             return
+        st_layer = _Layer1(st)
         self._steps.pop()
         self._nstep -= 1
         cur = self._steps[-1]
@@ -460,7 +484,9 @@ class OnlineMatcher:
         for k in range(seg + 1, self._seg + 1):
             self._reasons.pop(k, None)
         self._seg, self._gap, self._nocand = seg, gap, nocand
-        fix.step, fix.thinned, fix.seg = cur, True, cur.seg
+        fix.step, fix.seg = cur, cur.seg
+        fix.thin(st_layer)
+        self._near.append(fix)
         cur.pending += 1
         prev.remove(prev[-2])  # no longer a neighbour: as offline, out of the HMM's reach
 
@@ -586,6 +612,9 @@ class OnlineMatcher:
         raw = self._raw
         while raw and raw[0][0] < need:
             raw.popleft()
+        near = self._near
+        while near and near[0].t < need:
+            near.popleft()
         # the break reasons: only those of the current segment and of waiting fixes are
         # still read
         lo = self._fixes[0].seg if self._fixes else self._seg
@@ -628,10 +657,22 @@ class OnlineMatcher:
         t = (f.ts - self._t0_us) / 1e6
         if f.thinned:
             # its own nearest projection onto the path near its step, as an observation
-            s_own, e_own, o_own = path.project(j, f.layer)
+            s_own, e_own, o_own = path.project(j, f.cand)
         else:
             s_own, e_own, o_own = path.s[j], int(path.e[j]), float(path.o[j])
-        s_hat, _ = path.smooth(j, t, s_own, not f.thinned)
+        # the other thinned fixes within reach observe the road too (as offline: a
+        # stop's fixes pool into their mean)
+        reach = _SMOOTH_REACH * _SMOOTH_TAU_S
+        extra_t, extra_s = [], []
+        pj = path.piece[j]
+        for g in self._near:
+            if g is f or abs(g.t - t) > reach:
+                continue
+            jg = g.step.n - path.n0
+            if 0 <= jg < len(path.e) and path.piece[jg] == pj:
+                extra_t.append(g.t)
+                extra_s.append(path.project(jg, g.cand)[0])
+        s_hat, _ = path.smooth(j, t, s_own, not f.thinned, extra_t, extra_s)
         last = self._last_pos
         if last is not None:
             # never behind the fix emitted before it on the same path (as offline's
@@ -782,7 +823,7 @@ class _Path:
         self._post[j] = p / z if z > 0 else win[j].alpha
         return self._post[j]
 
-    def project(self, j: int, layer):
+    def project(self, j: int, cand: dict):
         """A thinned fix's own nearest candidate on the edges of the path's steps
         ``j - 2 .. j + 2`` (same piece): its along-route distance, edge, offset; the
         step's own position where none is."""
@@ -790,27 +831,28 @@ class _Path:
         for i in (j, j + 1, j - 1, j + 2, j - 2):
             if not 0 <= i < len(self.e) or self.piece[i] != self.piece[j]:
                 continue
-            hit = np.flatnonzero(layer.edge[0] == self.e[i])
-            if len(hit):
-                k = int(hit[0])
-                d = float(layer.dist[0, k])
-                if best is None or d < best[0]:
-                    o = float(layer.offset[0, k])
-                    best = (d, self.s[i] + (o - self.o[i]), int(self.e[i]), o)
+            od = cand.get(int(self.e[i]))
+            if od is not None and (best is None or od[1] < best[0]):
+                o = od[0]
+                best = (od[1], self.s[i] + (o - self.o[i]), int(self.e[i]), o)
         if best is None:
             return self.s[j], int(self.e[j]), float(self.o[j])
         return best[1], best[2], best[3]
 
-    def smooth(self, j: int, t: float, s_own: float, is_step: bool) -> tuple[float, float]:
+    def smooth(self, j, t, s_own, is_step, extra_t=(), extra_s=()) -> tuple[float, float]:
         """Along-route distance at time ``t`` near step ``j``: a local linear fit, in
         time, of the path's steps of ``j``'s piece within reach and of the fix's own
-        observation ``s_own`` (a thinned fix's), Gaussian weights of width
+        observation ``s_own`` (a thinned fix's) and of ``extra_t``/``extra_s`` (other
+        thinned fixes' own), Gaussian weights of width
         ``_SMOOTH_TAU_S``; and the fit's speed (m/s; ``inf`` where unknown)."""
         reach = _SMOOTH_REACH * _SMOOTH_TAU_S
         m = (self.piece == self.piece[j]) & (np.abs(self.t - t) <= reach)
         tt, ss = self.t[m] - t, self.s[m]
         if not is_step:
             tt, ss = np.r_[tt, 0.0], np.r_[ss, s_own]
+        if len(extra_t):
+            tt = np.r_[tt, np.asarray(extra_t) - t]
+            ss = np.r_[ss, extra_s]
         w = np.exp(-0.5 * (tt / _SMOOTH_TAU_S) ** 2)
         sw = w.sum()
         mt = (w * tt).sum() / sw
