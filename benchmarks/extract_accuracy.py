@@ -7,7 +7,15 @@ For each seed: ``simulate`` (noisy 1 Hz GPS with bias, outages and outliers; CAN
 ``compare_features`` with ``truth/<drive>/features.parquet``. Run for the default
 ``ExtractConfig`` and for variants (``--variant key=value,...``); a variant that changes a
 feature definition (e.g. ``node_pass_m``) re-simulates so that the truth uses the same
-definition. Writes ``benchmarks/results/extract_accuracy.md`` and ``.json``.
+definition. Writes ``benchmarks/results/extract_accuracy.md`` and ``.json``. The fixes
+come from ``match_trace`` for ``mode=offline`` and from the online matcher at lag 0 for
+``mode=causal`` (the default).
+
+    .venv/bin/python benchmarks/extract_accuracy.py --point-in-time [--seeds 2 5] ...
+
+compares the causal (point-in-time) and offline extraction, CAN odometry on and off
+(position error against the simulator's true position, feature accuracy): writes
+``benchmarks/results/point_in_time.md`` and ``.json``.
 """
 
 from __future__ import annotations
@@ -28,6 +36,13 @@ sys.path.insert(0, str(ROOT))
 
 # Extraction-only parameters: the truth does not depend on them.
 _EXTRACT_ONLY = {
+    "mode",
+    "odometry",
+    "gps_sigma_m",
+    "odometry_drift",
+    "accel_sigma_mps2",
+    "gate_m",
+    "dead_reckon_max_s",
     "can_smoothing_s",
     "can_max_gap_s",
     "grid_step_s",
@@ -42,7 +57,10 @@ def _parse(spec: str) -> dict:
     out = {}
     for part in filter(None, spec.split(",")):
         k, v = part.split("=", 1)
-        out[k] = float(v)
+        try:
+            out[k] = float(v)
+        except ValueError:  # mode=offline, odometry=False
+            out[k] = {"True": True, "False": False}.get(v, v)
     return out
 
 
@@ -95,7 +113,13 @@ def run_seed(
         gps = read_gps(d / "gps.csv").df
         can = read_can(d / "can.csv").df
         res = match_trace(g, gps, can=can)  # as the store job: dead reckoning from CAN
-        f = extract_drive(g, res.matched, res.route, can, cfg)
+        if cfg.mode == "causal":  # as the store job: the fixes matched again at lag 0
+            from mapfeat.extract.causal import causal_matched
+
+            m = causal_matched(g, gps)
+        else:
+            m = res.matched
+        f = extract_drive(g, m, res.route, can, cfg)
         f["drive_id"] = f"{seed}-{d.name}"
         t = pd.read_parquet(out / "truth" / d.name / "features.parquet")
         t["drive_id"] = f"{seed}-{d.name}"
@@ -107,6 +131,130 @@ def run_seed(
     return pd.concat(preds, ignore_index=True), pd.concat(truths, ignore_index=True)
 
 
+#: The four pipelines of ``--point-in-time``: (mode, odometry). CAN off also matches
+#: without CAN (the offline matcher's dead reckoning); the online matcher never uses it.
+PIT_VARIANTS: tuple[tuple[str, bool], ...] = (
+    ("causal", True),
+    ("causal", False),
+    ("offline", True),
+    ("offline", False),
+)
+
+
+def _position_error(g, f: pd.DataFrame, route: pd.DataFrame, pos: pd.DataFrame) -> np.ndarray:
+    """Distance (m) from each row's estimated position on the route to the true one."""
+    from mapfeat.extract.route import build_route
+
+    err = np.full(len(f), np.nan)
+    truth = pos.assign(ts=pd.to_datetime(pos["ts"], utc=True)).set_index("ts")
+    tx, ty = g.to_xy(truth["lon"].to_numpy(), truth["lat"].to_numpy())
+    xy = pd.DataFrame({"x": tx, "y": ty}, index=truth.index)
+    for seg in f["segment"].unique():
+        r = route[route["segment"] == seg].sort_values("seq")
+        R = build_route(g, g.edge_index(r["edge_id"].to_numpy(np.int64)))
+        on = (f["segment"] == seg).to_numpy()
+        px, py = R.point_at(f["s_m"].to_numpy()[on])
+        t = xy.reindex(pd.DatetimeIndex(f["ts"][on]))
+        err[on] = np.hypot(px - t["x"].to_numpy(), py - t["y"].to_numpy())
+    return err
+
+
+def point_in_time(seeds: list[int], drives: int, minutes: float) -> int:
+    """Causal vs offline, CAN on vs off: position error against the simulator's truth,
+    feature accuracy, and rows changed by cutting the drive; writes point_in_time.md."""
+    import time
+
+    from mapfeat.extract import ExtractConfig, extract_drive
+    from mapfeat.extract.causal import causal_matched
+    from mapfeat.extract.compare import compare_features
+    from mapfeat.graph import build_graph
+    from mapfeat.io import read_can, read_gps
+    from mapfeat.match import match_trace
+    from mapfeat.simulate import SimConfig, simulate
+
+    acc = {v: {"err": [], "pred": [], "truth": [], "s": 0.0, "rows_truth": 0} for v in PIT_VARIANTS}
+    with tempfile.TemporaryDirectory() as tmp:
+        for seed in seeds:
+            out = Path(tmp) / f"sim-{seed}"
+            simulate(
+                out,
+                SimConfig(seed=seed, minutes=minutes, drives=drives, frames=False, progress=False),
+            )
+            g = build_graph(out / "town.osm")
+            for d in sorted((out / "drives").iterdir()):
+                gps, can = read_gps(d / "gps.csv").df, read_can(d / "can.csv").df
+                pos = pd.read_parquet(out / "truth" / d.name / "positions.parquet")
+                truth = pd.read_parquet(out / "truth" / d.name / "features.parquet")
+                truth["ts"] = pd.to_datetime(truth["ts"], utc=True)
+                truth["drive_id"] = f"{seed}-{d.name}"
+                t0 = time.process_time()
+                online = causal_matched(g, gps)
+                t_online = time.process_time() - t0
+                offline = {on: match_trace(g, gps, can=can if on else None) for on in (True, False)}
+                for mode, on in PIT_VARIANTS:
+                    res = offline[on]
+                    m = online if mode == "causal" else res.matched
+                    t0 = time.process_time()
+                    f = extract_drive(
+                        g,
+                        m,
+                        res.route,
+                        can,
+                        ExtractConfig(mode=mode, odometry=on, free_flow="geometry"),
+                    )
+                    a = acc[(mode, on)]
+                    a["s"] += time.process_time() - t0 + (t_online if mode == "causal" else 0.0)
+                    a["err"].append(_position_error(g, f, res.route, pos))
+                    a["pred"].append(f.assign(drive_id=f"{seed}-{d.name}"))
+                    a["truth"].append(truth.drop(columns=["s_graph_m"], errors="ignore"))
+                    a["rows_truth"] += len(truth)
+    rows = {}
+    for (mode, on), a in acc.items():
+        err = np.concatenate(a["err"])
+        err = err[np.isfinite(err)]
+        c = compare_features(pd.concat(a["pred"]), pd.concat(a["truth"]))
+        name = f"{mode}, CAN {'on' if on else 'off'}"
+        rows[name] = {
+            "rows": int(sum(len(p) for p in a["pred"])),
+            "rows_share": sum(len(p) for p in a["pred"]) / max(a["rows_truth"], 1),
+            "pos_median_m": float(np.median(err)),
+            "pos_p95_m": float(np.percentile(err, 95)),
+            "pos_max_m": float(err.max()),
+            "cpu_s": a["s"],
+            **{k: c[k] for k in c if k.endswith(("_mae_m", "_mae_deg", "_equal", "_1pm"))},
+        }
+        print(name, json.dumps(rows[name]), flush=True)
+    out = ROOT / "benchmarks" / "results"
+    (out / "point_in_time.json").write_text(json.dumps(rows, indent=1) + "\n")
+    hours = len(seeds) * drives * minutes / 60
+    names = list(rows)
+    md = [
+        "# point-in-time (causal) vs offline extraction, CAN odometry on vs off",
+        "",
+        f"`.venv/bin/python benchmarks/extract_accuracy.py --point-in-time --seeds "
+        f"{' '.join(map(str, seeds))} --drives {drives} --minutes {minutes:g}`",
+        "",
+        f"{len(seeds)} seeds × {drives} drives × {minutes:g} min = {hours:.1f} h of simulated "
+        "driving (noisy 1 Hz GPS, 10 Hz CAN). Causal: the online matcher at lag 0, the forward "
+        "filter along the route, dead reckoning after the last fix. Offline: `match_trace` "
+        "(with CAN when CAN is on), interpolation between fixes, residual smoothing over ±20 s. "
+        "The route (the driven route standing in for the planned route) is the offline "
+        "matcher's in every column. Position error: distance from the estimated point on the "
+        "route to the simulator's true position (it includes the lane offset from the road "
+        "centre line and the matcher's wrong roads). CPU: extraction, plus the online "
+        "matcher's for causal (not the offline matcher's).",
+        "",
+        "| metric | " + " | ".join(names) + " |",
+        "|---|" + "---|" * len(names),
+    ]
+    for k in rows[names[0]]:
+        fmt = "{:.0f}" if k == "rows" else "{:.4g}"
+        md.append(f"| `{k}` | " + " | ".join(fmt.format(rows[n][k]) for n in names) + " |")
+    md.append("")
+    (out / "point_in_time.md").write_text("\n".join(md))
+    return 0
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seeds", type=int, nargs="+", default=[2, 5])
@@ -115,7 +263,14 @@ def main() -> int:
     ap.add_argument(
         "--variant", action="append", default=[], help="ExtractConfig overrides, key=value,..."
     )
+    ap.add_argument(
+        "--point-in-time",
+        action="store_true",
+        help="causal vs offline, CAN on vs off (writes point_in_time.md) instead",
+    )
     args = ap.parse_args()
+    if args.point_in_time:
+        return point_in_time(args.seeds, args.drives, args.minutes)
 
     from mapfeat.extract import ExtractConfig
     from mapfeat.extract.compare import TARGETS, compare_features
