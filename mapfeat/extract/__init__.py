@@ -2,13 +2,20 @@
 
 :func:`features_along_route` is the pure core (route edges + along-route distances →
 features); :func:`extract_drive` turns one drive's matched fixes (and CAN speed) into the
-0.1 s grid; :func:`extract_store` runs it over a feature store. Definitions:
+0.1 s grid, point in time by default (:func:`causal_matched` gives its fixes); :func:`extract_store` runs it over a feature store. Definitions:
 ``docs/features.md``.
 """
 
 from __future__ import annotations
 
-from mapfeat.extract.config import FEATURE_COLUMNS, FUTURE_HEADING_M, OUTPUT_COLUMNS, ExtractConfig
+from mapfeat.extract.causal import causal_matched
+from mapfeat.extract.config import (
+    FEATURE_COLUMNS,
+    FUTURE_HEADING_M,
+    MODES,
+    OUTPUT_COLUMNS,
+    ExtractConfig,
+)
 from mapfeat.extract.drive import extract_drive
 from mapfeat.extract.features import features_along_route
 from mapfeat.extract.route import RouteGeometry, build_route
@@ -17,6 +24,8 @@ __all__ = [
     "features_along_route",
     "extract_drive",
     "extract_store",
+    "causal_matched",
+    "MODES",
     "ExtractConfig",
     "FEATURE_COLUMNS",
     "OUTPUT_COLUMNS",

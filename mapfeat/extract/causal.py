@@ -257,7 +257,12 @@ def _run_filter(
             t_state = ti
             group += 1
         elif not standing:  # while CAN says the car stands, fixes do not move it
+            s_before, slow = st.s, st.v < 2 * V_STOP_MPS
             st.update(z, r)
+            if odo is None and slow and st.v < 2 * V_STOP_MPS:
+                # no CAN: the filter's speed says it stands; GPS noise would otherwise
+                # creep the (never decreasing) position past the line it waits at
+                st.s = s_before
         rejects = 0
         if odo is not None and odo.standing(ti, MIN_STOP_S):
             snapped = _snap_stop(st.s, stop_s[st.k], cfg.stop_snap_m, cfg.stop_gap_m)

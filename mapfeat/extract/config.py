@@ -72,7 +72,9 @@ class ExtractConfig:
     gps_sigma_m
         Causal mode: standard deviation of a fix's along-route position (m).
     odometry_drift
-        Causal mode: relative error of the CAN distance (fraction of the distance driven).
+        Causal mode: error of the CAN distance as a fraction of the distance driven (the
+        filter's process noise: with it the fixes also pull the estimate towards a slowly
+        varying GPS bias instead of lagging behind it).
     accel_sigma_mps2
         Causal mode without CAN: standard deviation of the acceleration of the
         constant-velocity model (m/s²).
@@ -135,7 +137,7 @@ class ExtractConfig:
     mode: str = "causal"
     odometry: bool = True
     gps_sigma_m: float = 5.0
-    odometry_drift: float = 0.03
+    odometry_drift: float = 0.1
     accel_sigma_mps2: float = 1.0
     gate_m: float = 15.0
     dead_reckon_max_s: float = 5.0
