@@ -238,6 +238,7 @@ def _comparisons(names: list[str], baseline_names: list[str]) -> list[tuple[str,
 
 
 def _intervals(comparisons, preps_by_name, clusters, masks, base, config):
+    """Block-bootstrap interval of each comparison (one set of resamples for all)."""
     boot = BlockBootstrap(
         block_ids(base, config.boot_block_s), config.boot_n, config.boot_seed, config.boot_level
     )
