@@ -52,6 +52,11 @@ def build_store(work: Path, minutes: float, gps_hz: float) -> tuple[Path, Path, 
     stamp = work / "pipeline.json"
     want = {"minutes": minutes, "gps_hz": gps_hz}
     if stamp.is_file() and json.loads(stamp.read_text()).get("params") == want:
+        from mapfeat.store import Store
+
+        if "drive_000" not in Store(store).drive_ids("features"):  # a newer features version
+            _cli("match", "--graph", str(graph), "--store", str(store))
+            _cli("extract", "--graph", str(graph), "--store", str(store))
         return store, graph, json.loads(stamp.read_text())["seconds"]
     t = time.perf_counter()
     sim = work / "sim"

@@ -42,7 +42,7 @@ class ViewConfig:
     frame_max_width: int = 320
     jpeg_quality: int = 70
     camera: str | None = None
-    max_points: int = 4000
+    max_points: int = 2400
     gap_s: float = 0.2
 
     def __post_init__(self) -> None:
