@@ -50,17 +50,24 @@ def _edit(path: Path, old: str, new: str) -> None:
     path.write_text(text.replace(old, new, 1))
 
 
-def test_a_code_change_in_the_matcher_changes_only_the_match_code(pkg_copy):
-    before = _codes_of(pkg_copy)
-    target = pkg_copy / "mapfeat" / "match" / "hmm.py"
+def _codes_after_edit(pkg_copy: Path, rel: str) -> dict[str, str]:
+    target = pkg_copy / "mapfeat" / rel
     original = target.read_text()
     try:
         target.write_text(original + "\n_UNUSED_CONSTANT = 1\n")
-        after = _codes_of(pkg_copy)
+        return _codes_of(pkg_copy)
     finally:
         target.write_text(original)
+
+
+def test_a_code_change_in_the_matcher_re_matches(pkg_copy):
+    before = _codes_of(pkg_copy)
+    # the HMM runs in matching, and in extraction exactly where extraction imports it
+    # (the causal features run the online matcher)
+    after = _codes_after_edit(pkg_copy, "match/hmm.py")
     assert after["match"] != before["match"]
-    assert after["extract"] == before["extract"]
+    extract_runs_hmm = "mapfeat.match.hmm" in _codehash.stage_modules("extract")
+    assert (after["extract"] != before["extract"]) == extract_runs_hmm
     assert after["ingest"] == before["ingest"]
 
 
