@@ -193,6 +193,7 @@ def run_demo(out: str | Path = "mapfeat-demo", quick: bool = False) -> Path:
         report,
         compare=tuple(run_dirs[1:]),
         pid_reference=run_dirs[-1],
+        truth=sim,  # the simulator's noise-free commands: the human's comfort without sensor noise
     )
     # the viewer: one page per held-out test drive, and the store index
     test_ids = json.loads((run_dirs[0] / "split.json").read_text())["test"]
