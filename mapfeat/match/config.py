@@ -97,17 +97,22 @@ class CandidateConfig:
     Attributes
     ----------
     search_radius_m
-        Candidate search radius (m) of a fix without ``accuracy_m``.
+        Candidate search radius (m) of a fix without ``accuracy_m`` (Valhalla Meili's
+        default).
     accuracy_factor
         With ``accuracy_m``: radius = clip(accuracy_factor × accuracy_m,
-        ``min_radius_m``, ``max_radius_m``) (dimensionless).
+        ``min_radius_m``, ``max_radius_m``) (dimensionless; as OSRM, which searches 3 ×
+        a fix's stated accuracy).
     min_radius_m, max_radius_m
-        Bounds of that per-fix radius (m).
+        Bounds of that per-fix radius (m): half the default radius, and the 200 m of
+        Newson & Krumm and Barefoot.
     k
-        At most this many candidates per fix, nearest first (count).
+        At most this many candidates per fix, nearest first (count;
+        cross-validated: benchmarks/results/cv_match.md).
     min_matched_share
         A trace with a smaller share of its fixes within their search radius of a road
-        is matched with a warning (0–1). None at all is an error.
+        is matched with a warning (0–1; a reporting threshold, it does not change the
+        match). None at all is an error.
     max_trace_speed_mps
         A trace whose median straight-line speed between consecutive fixes exceeds this
         (m/s) is matched with a warning: no car keeps that up (0: no check).
@@ -142,16 +147,20 @@ class EmissionConfig:
     sigma_z
         GPS noise σ_z (m) of the Gaussian emission; ``None``: 1.4826 × the median
         distance of each fix to its nearest candidate, clipped to
-        [``sigma_min``, ``sigma_max``].
+        [``sigma_min``, ``sigma_max``] (Newson & Krumm's robust estimate).
     sigma_min, sigma_max
-        Bounds of the estimated σ_z (m).
+        Bounds of the estimated σ_z (m). ``sigma_min``: cross-validated:
+        benchmarks/results/cv_match.md; ``sigma_max``: the largest noise Newson & Krumm
+        tested.
     floor_sigma
         The emission is ``exp(-d²/2σ_z²) + exp(-k²/2)`` with ``k`` = ``floor_sigma``
         (in units of σ_z): a mixture with outliers (multipath fixes, a road drawn metres
-        off), so that the route decides between far candidates. 0: the plain Gaussian.
+        off), so that the route decides between far candidates. 0: the plain Gaussian
+        (cross-validated: benchmarks/results/cv_match.md).
     floor_max_dt_s
         The floor applies only to a fix with a neighbour at most this many seconds
-        away: in a sparse trace each fix is the only evidence of where the car went (s).
+        away: in a sparse trace each fix is the only evidence of where the car went (s;
+        cross-validated: benchmarks/results/cv_match.md).
     """
 
     sigma_z: float | None = None
@@ -176,21 +185,23 @@ class TransitionConfig:
     beta
         Scale (m) of the exponential transition on |route − straight line|; ``None``:
         the median over steps of the best pair's deviation / ln 2, clipped to
-        [``beta_min``, ``beta_max``].
+        [``beta_min``, ``beta_max``]. The default is Valhalla Meili's (also
+        cross-validated: benchmarks/results/cv_match.md).
     beta_min, beta_max
-        Bounds of the estimated β (m).
+        Bounds of the estimated β (m; used only with ``beta=None``).
     max_speed_mps
         A route may not exceed ``max_speed_mps`` × Δt + ``route_slack_m`` (m/s; not
-        applied when Δt = 0). A step that only this bound stops breaks the segment
-        with the reason ``speed``.
+        applied when Δt = 0; 198 km/h, above the 180 km/h of OSRM's car profile). A
+        step that only this bound stops breaks the segment with the reason ``speed``.
     route_factor
         A route may not exceed ``route_factor`` × straight line + ``route_slack_m``
-        (dimensionless).
+        (dimensionless; Valhalla's ``max_route_distance_factor``).
     route_slack_m
-        Additive slack of both bounds (m): GPS noise at both ends.
+        Additive slack of both bounds (m): GPS noise at both ends
+        (cross-validated: benchmarks/results/cv_match.md).
     uturn_penalty_m
         Route length added for a U-turn, at an edge's end or mid-edge on a two-way road
-        (m).
+        (m; cross-validated: benchmarks/results/cv_match.md).
     window
         HMM steps per batched shortest-path search (count; speed only, no effect on the
         result).
@@ -220,15 +231,15 @@ class SegmentConfig:
     ----------
     max_gap_s
         A time gap longer than this (s) between consecutive fixes starts a new segment
-        (reason ``gap``).
+        (reason ``gap``; cross-validated: benchmarks/results/cv_match.md).
     gap_still_factor
         Where the fixes either side of such a gap lie within ``gap_still_factor`` × σ_z
         of each other (the car stood), the HMM runs on across the gap, so the car keeps
         its edge and direction; the segment still starts anew (dimensionless; 0: every
-        gap also breaks the HMM).
+        gap also breaks the HMM; cross-validated: benchmarks/results/cv_match.md).
     breakage_distance_m
         Consecutive steps farther apart than this (m) start a new segment (reason
-        ``gap``).
+        ``gap``; Valhalla's ``breakage_distance``).
     """
 
     max_gap_s: float = 180.0
@@ -247,11 +258,13 @@ class OutlierConfig:
     ----------
     outlier_skip
         A step that no route reaches from its neighbour, while the steps either side of
-        it reach each other, is dropped from the HMM rather than breaking the segment.
+        it reach each other, is dropped from the HMM rather than breaking the segment
+        (cross-validated: benchmarks/results/cv_match.md).
     outlier_fix_max_dt_s
         With ``outlier_skip``: a fix more than 6σ_z from the position its neighbours
         give for its time, while those two are closer to each other than to it and at
-        most this many seconds apart, is a lone GPS jump (s; 0 disables).
+        most this many seconds apart, is a lone GPS jump (s; 0 disables;
+        cross-validated: benchmarks/results/cv_match.md).
     excursion_min_s
         Parked with the GPS elsewhere: a run of at least this many seconds (s; 0
         disables) slower than ``excursion_speed_mps`` that ends within
@@ -264,6 +277,8 @@ class OutlierConfig:
         displacement over 10 s.
     excursion_radius_m
         Radius of that rule (m).
+
+    The three ``excursion_*`` values are cross-validated: benchmarks/results/cv_match.md.
     """
 
     outlier_skip: bool = True
@@ -285,18 +300,22 @@ class StopConfig:
     ----------
     thin_factor
         Fixes within ``thin_factor`` × σ_z of the last kept fix are left out of the HMM
-        and placed along the route afterwards (dimensionless; 0 disables thinning).
+        and placed along the route afterwards (dimensionless; 0 disables thinning;
+        Newson & Krumm's 2σ_z pre-filter).
     stop_radius_factor, stop_window_s, stop_min_fixes
         A fix where the mean positions of the fixes in the ``stop_window_s`` (s) before
         and after it (each at least ``stop_min_fixes`` fixes: dense traces only) lie
         within ``stop_radius_factor`` × σ_z of each other is standing; a run of
         standing fixes is one stop, observed once by the HMM at its median position
-        and mean time (0 disables).
+        and mean time (0 disables). Chosen for dense (10 Hz) traces: at 1 Hz the window
+        holds too few fixes, so the 1 Hz tracks of benchmarks/results/cv_match.md do not
+        test it.
     stop_snap_m, stop_gap_m
         After the along-route fit, a stop (slower than 0.6 m/s for 1 s or more) less
         than ``stop_snap_m`` (m) past a stop node (signal, give-way or stop sign,
         crossing) is placed ``stop_gap_m`` (m) before it: cars wait before such nodes
-        (0 disables).
+        (0 disables). Design values: about twice the GPS bias σ of the odometry model,
+        and a car waiting at the line; they move a stop along its road, never the route.
     """
 
     thin_factor: float = 2.0
@@ -333,6 +352,9 @@ class PlacementConfig:
         close to or beyond that extent: ``prob`` is multiplied by e / (e + p·e_out),
         where e is the emission of the matched road and e_out that of a road at the
         fix's distance from the extent (0 disables).
+
+    These values were set on simulated drives, whose truth gives the along-route error
+    and the reliability of ``prob``; they do not change the matched route.
     """
 
     smooth_accel_psd: float = 10.0
@@ -380,6 +402,11 @@ class OdometryConfig:
     steering_ratio, wheelbase_m
         Nominal vehicle for the steering's heading (dimensionless, m; the fit estimates
         the scale).
+
+    The noise values describe a typical car and consumer GNSS receiver (the simulator's
+    sensor model); the accuracy when a drive's sensors differ from them by up to ±50 %
+    is in benchmarks/results/cv_match.md. They place the fixes along the route and do
+    not change the route.
     """
 
     enabled: bool = True
