@@ -123,14 +123,16 @@ these tracks by more than 0.022 at 1 Hz; the changes that help one hurt another.
   `00000075`). 66: the fixes drive a 734 m dead-end road out and back three times (378
   fixes within 30 m of it, median 8.6 m, no gap), the reference once: d+ 2,903 m, 4.0 %
   of the track. 54: d+ 661 m on arcs 2 m from the fixes, d− 0. 84: the reference drives
-  448 m (two arcs) where the fixes stand 14 m off another arc. 75: the reference ends
+  a 224 m dead end out and back (448 m) whose middle no fix comes within 68 m of, while
+  the fixes stand 13–14 m off the road before it. 75: the reference ends
   with a 185 m return leg after the last fix, and the map is disconnected where the
   truth crosses (a dead end 10 m from the next arc), which becomes a break. The matcher
   follows the fixes; no setting recovers these.
 - **Far-off fixes** (`00000093`, `00000057`, the start of `00000084`). Fixes 25–70 m off
-  the road for 10–60 s: in 93 (t 837–869 s) 38–58 m from the true road, beyond the 50 m
+  the road for 10–60 s: in 93 (t 845–869 s) 23–58 m from the true road, beyond the 50 m
   search radius at the worst, so the true road is not a candidate; the match takes a side
-  road and then keeps a parallel road 6–8 m away until the two merge. In 57 the first
+  road and then keeps a parallel road 6–8 m from the fixes (the true one: 1–2 m) until
+  the two merge, as leaving it costs a detour. In 57 the first
   24 s after a cold start lie 27–68 m off and the match drives a 505 m side loop. A
   100 m radius helps 54 and 84 at 1 Hz (+0.005, +0.007) and costs 57, 75 and 81 when
   thinned (−0.008 to −0.023): a wider net catches wrong roads where no neighbouring fix
