@@ -62,6 +62,10 @@ def _rows_before(f: pd.DataFrame, c: pd.Timestamp, seg: int, s_c: float, lookahe
     return f[keep].reset_index(drop=True)
 
 
+def _null(v) -> bool:
+    return v is None or v is pd.NA
+
+
 def _equal_rows(a: pd.DataFrame, b: pd.DataFrame) -> np.ndarray:
     """Per row, whether every column is identical (NaN equals NaN, lists compared)."""
     same = np.ones(len(a), bool)
@@ -70,8 +74,8 @@ def _equal_rows(a: pd.DataFrame, b: pd.DataFrame) -> np.ndarray:
         if col == "other_roads_heading_deg":
             same &= np.array(
                 [
-                    (p is None and q is None)
-                    or (p is not None and q is not None and list(p) == list(q))
+                    (_null(p) and _null(q))
+                    or (not _null(p) and not _null(q) and list(p) == list(q))
                     for p, q in zip(x, y, strict=True)
                 ],
                 dtype=bool,

@@ -207,6 +207,7 @@ def _run_filter(
     last_k, last_s, t_used, run_last = -1, -np.inf, -np.inf, None
     t_state = -np.inf
     rejects, group = 0, 0
+    slow_since: float | None = None
     for i in range(len(t_fix)):
         lst = occ.get(int(e_fix[i]))
         if not lst:
@@ -264,7 +265,16 @@ def _run_filter(
                 # creep the (never decreasing) position past the line it waits at
                 st.s = s_before
         rejects = 0
-        if odo is not None and odo.standing(ti, MIN_STOP_S):
+        if odo is None:  # no CAN: standing is the filter's speed staying low
+            slow_since = (
+                (ti if slow_since is None else slow_since) if st.v < 2 * V_STOP_MPS else None
+            )
+        stood = (
+            odo.standing(ti, MIN_STOP_S)
+            if odo is not None
+            else slow_since is not None and ti - slow_since >= MIN_STOP_S
+        )
+        if stood:
             snapped = _snap_stop(st.s, stop_s[st.k], cfg.stop_snap_m, cfg.stop_gap_m)
             if snapped is not None and abs(snapped - st.s) > 1e-9:
                 st.s = snapped

@@ -138,7 +138,7 @@ class ExtractConfig:
     odometry: bool = True
     gps_sigma_m: float = 5.0
     odometry_drift: float = 0.1
-    accel_sigma_mps2: float = 1.0
+    accel_sigma_mps2: float = 6.0
     gate_m: float = 15.0
     dead_reckon_max_s: float = 5.0
     grid_step_s: float = 0.1
