@@ -41,7 +41,7 @@ def viterbi(emit: np.ndarray, trans: np.ndarray) -> tuple[np.ndarray, np.ndarray
         return state, segment
     starts = np.zeros(n, dtype=bool)
     starts[0] = True
-    kern = _kernels.compiled(n)
+    kern = _kernels.exact(n)  # the same states as the numpy loop below
     if kern is not None:
         c = _kernels.contiguous
         kern.viterbi_loop(c(emit), c(trans), state, starts)

@@ -26,6 +26,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from mapfeat.match import _kernels
 from mapfeat.match.hmm import posterior_matrix, viterbi
 from mapfeat.match.observe import Candidates, Observation, Steps, find_candidates
 
@@ -139,7 +140,7 @@ class Lattice:
         self.graph = graph
         self.lines = lines
         self.config = config
-        self.edge_len = np.asarray(graph.edge_len_xy, dtype=np.float64)
+        self.edge_len = np.ascontiguousarray(graph.edge_len_xy, dtype=np.float64)
 
     # ------------------------------------------------------------------ one step
     def layer(self, x, y, radius) -> Layers:
@@ -351,6 +352,12 @@ class Lattice:
         uturn_mid = np.zeros((ns, kmax, kmax), dtype=bool)
         best = np.full(ns, np.inf)
         E, Off = layers.edge, layers.offset
+        kern = _kernels.exact(ns)
+        if kern is not None:  # compiled: no intermediate arrays, so no blocks
+            self._route_kernel(
+                kern, E[:-1], Off[:-1], E[1:], Off[1:], bound, forced, gc, trans, uturn_mid, best
+            )
+            return trans, uturn_mid, best, bound, forced, still_gap, gc
         for b0 in range(0, ns, _BLOCK):
             b1 = min(b0 + _BLOCK, ns)
             rd, um = self.route_distances(
@@ -463,6 +470,12 @@ class Lattice:
         """
         cfg = self.config.transition
         ns, k = Ef.shape
+        kern = _kernels.exact(ns)
+        if kern is not None:
+            route = np.empty((ns, k, Et.shape[1]))
+            um = np.empty(route.shape, dtype=bool)
+            self._route_kernel(kern, Ef, Of, Et, Ot, bound, forced, None, route, um, None)
+            return route, um
         L = self.edge_len
         ei = Ef[:, :, None]
         ej = Et[:, None, :]
@@ -518,6 +531,36 @@ class Lattice:
         route = np.where(use_mid, mid, route)
         route = np.where(valid & (route <= bound[:, None, None]), route, np.inf)
         return route, use_mid & np.isfinite(route)
+
+    def _route_kernel(self, kern, Ef, Of, Et, Ot, bound, forced, gc, out, um, best):
+        """:meth:`route_distances` compiled (``gc`` given: the deviations from it, and
+        their minimum per move into ``best``), into ``out`` and ``um``."""
+        lines = self.lines
+        c = np.ascontiguousarray
+        none = np.zeros(0)
+        kern.route_loop(
+            c(Ef, dtype=np.int64),
+            c(Of, dtype=np.float64),
+            c(Et, dtype=np.int64),
+            c(Ot, dtype=np.float64),
+            np.array(np.broadcast_to(bound, len(Ef)), dtype=np.float64),
+            np.array(np.broadcast_to(forced, len(Ef)), dtype=bool),
+            none if gc is None else c(gc, dtype=np.float64),
+            self.edge_len,
+            c(lines.edge_reverse),
+            c(lines.edge_u),
+            c(lines.edge_v),
+            c(lines.turn_offsets),
+            c(lines.turn_to),
+            c(lines.turn_w),
+            lines.turn_in_offsets,
+            lines.turn_in,
+            lines.turn_from,
+            float(self.config.transition.uturn_penalty_m),
+            out,
+            um,
+            none if best is None else best,
+        )
 
     def _reconstruct(self, ch_edge, ch_off, seg, uturn_mid, state, bound):
         """Edge sequence per segment and each step's position in it."""

@@ -89,6 +89,11 @@ class LineGraph:
         self.turn_to = to
         self.turn_uturn = self.is_uturn(frm, to)
         self.turn_w = self.edge_len[to] + _EPS + np.where(self.turn_uturn, self.uturn_penalty, 0.0)
+        # the turns into each edge (CSR over the edge turned onto), for the compiled routes
+        self.turn_from = frm
+        self.turn_in = np.argsort(to, kind="stable").astype(np.int64)
+        self.turn_in_offsets = np.zeros(e + 1, dtype=np.int64)
+        np.cumsum(np.bincount(to, minlength=e), out=self.turn_in_offsets[1:])
         # scratch map global edge -> local vertex of the current crop (reset after use)
         self._local = np.full(e, -1, dtype=np.int64)
 
