@@ -34,8 +34,9 @@ import numpy as np
 
 __all__ = ["EXACT_MIN_STEPS", "MIN_STEPS", "compiled", "contiguous", "exact", "load"]
 
-#: Steps of the first HMM that is worth loading the compiled loops for (≈ 0.05 s of numpy).
-MIN_STEPS = 2000
+#: Steps of the first HMM that is worth loading the compiled loops for (≈ 0.03 s of numpy,
+#: and the routes of a lattice this long gain ≈ 0.1 s from them).
+MIN_STEPS = 1000
 
 #: Steps of the first lattice worth loading the compiled loops for, for the loops whose
 #: numbers are the numpy path's to the bit (routes, Viterbi; numpy with cropped scipy

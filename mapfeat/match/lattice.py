@@ -588,21 +588,25 @@ class Lattice:
             limit = bmax + float(self.edge_len[pairs[:, 1]].max())  # as in route_distances
             for s, p in zip(steps, lines.paths(pairs, limit, bmax, pool), strict=True):
                 paths[int(s)] = p
-        routes: list[list[int]] = []
-        pos = np.zeros(nk, dtype=np.int64)
-        cur: list[int] = []
-        for i in range(nk):
-            e = int(ch_edge[i])
-            if i == 0 or seg[i] != seg[i - 1]:
-                if cur:
-                    routes.append(cur)
-                cur = [e]
-            else:
-                p = paths.get(i - 1)
-                if p is not None and len(p):
-                    cur.extend(int(v) for v in p)
-                if cur[-1] != e:
-                    cur.append(e)
-            pos[i] = len(cur) - 1
-        routes.append(cur)
+        if nk == 0:
+            return [[]], np.zeros(0, dtype=np.int64)
+        # each step adds to its segment's route: its edge where the segment starts, else
+        # the path from the step before (which ends on its edge), else its edge where it
+        # differs from the step before's
+        start = np.ones(nk, dtype=bool)
+        start[1:] = seg[1:] != seg[:-1]
+        add = np.ones(nk, dtype=np.int64)
+        add[1:] = (ch_edge[1:] != ch_edge[:-1]) | start[1:]
+        full = {s + 1: p for s, p in paths.items() if len(p) and not start[s + 1]}
+        for i, p in full.items():
+            add[i] = len(p)
+        end = np.cumsum(add)
+        flat = np.repeat(np.asarray(ch_edge, dtype=np.int64), add)
+        for i, p in full.items():
+            flat[end[i] - add[i] : end[i]] = p
+        first = (end - add)[start]  # where each segment's route starts in flat
+        pos = end - 1 - first[np.cumsum(start) - 1]
+        bounds = np.append(first, end[-1]).tolist()
+        flat = flat.tolist()
+        routes = [flat[a:b] for a, b in zip(bounds[:-1], bounds[1:], strict=True)]
         return routes, pos
