@@ -172,6 +172,11 @@ def point_in_time(seeds: list[int], drives: int, minutes: float) -> int:
     from mapfeat.match import match_trace
     from mapfeat.simulate import SimConfig, simulate
 
+    sys.path.insert(0, str(ROOT / "tests"))
+    import test_point_in_time as _pit
+
+    rng = np.random.default_rng(7)
+    leak = {"causal": [0, 0, 0], "offline": [0, 0, 0]}  # rows compared, identical, missing
     acc = {v: {"err": [], "pred": [], "truth": [], "s": 0.0, "rows_truth": 0} for v in PIT_VARIANTS}
     with tempfile.TemporaryDirectory() as tmp:
         for seed in seeds:
@@ -191,6 +196,9 @@ def point_in_time(seeds: list[int], drives: int, minutes: float) -> int:
                 online = causal_matched(g, gps)
                 t_online = time.process_time() - t0
                 offline = {on: match_trace(g, gps, can=can if on else None) for on in (True, False)}
+                for mode in ("causal", "offline"):  # the check of tests/test_point_in_time.py
+                    c = _pit._compare(g, (d.name, gps, can, offline[True].route), mode, rng)
+                    leak[mode] = [x + y for x, y in zip(leak[mode], c, strict=True)]
                 for mode, on in PIT_VARIANTS:
                     res = offline[on]
                     m = online if mode == "causal" else res.matched
@@ -225,7 +233,6 @@ def point_in_time(seeds: list[int], drives: int, minutes: float) -> int:
         }
         print(name, json.dumps(rows[name]), flush=True)
     out = ROOT / "benchmarks" / "results"
-    (out / "point_in_time.json").write_text(json.dumps(rows, indent=1) + "\n")
     hours = len(seeds) * drives * minutes / 60
     names = list(rows)
     md = [
@@ -250,7 +257,23 @@ def point_in_time(seeds: list[int], drives: int, minutes: float) -> int:
     for k in rows[names[0]]:
         fmt = "{:.0f}" if k == "rows" else "{:.4g}"
         md.append(f"| `{k}` | " + " | ".join(fmt.format(rows[n][k]) for n in names) + " |")
-    md.append("")
+    md += [
+        "",
+        f"Cut drives ({_pit.CUTS} random cut times c per drive, GPS and CAN after c dropped, "
+        "the route known up to the car's position at c; rows at t <= c whose 250 m "
+        "look-ahead ends before that position; CAN on): the check of "
+        "`tests/test_point_in_time.py`.",
+        "",
+        "| mode | rows compared | identical | missing in one of the two |",
+        "|---|---|---|---|",
+        *(
+            f"| {m} | {n} | {same} ({same / max(n, 1):.1%}) | {miss} |"
+            for m, (n, same, miss) in leak.items()
+        ),
+        "",
+    ]
+    doc = {"variants": rows, "cuts": leak}
+    (out / "point_in_time.json").write_text(json.dumps(doc, indent=1) + "\n")
     (out / "point_in_time.md").write_text("\n".join(md))
     return 0
 
