@@ -35,6 +35,7 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pandas as pd
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -281,6 +282,129 @@ def pool(reports: dict[int, Path]) -> str:
     return "\n".join(lines) + "\n"
 
 
+#: The paper's three patterns and the baseline checks: (label, b, a, subset, metric).
+CLAIMS = (
+    ("(1) map features, intersections", "model3_map_features", "model1_camera", "C", "A_s"),
+    ("(1) route map only", "model2_route_map", "model1_camera", "C", "A_s"),
+    ("(1) map features over route map", "model3_map_features", "model2_route_map", "C", "A_s"),
+    ("(2) comfort loss", "model4_comfort", "model3_map_features", "S", "C_lat"),
+    ("(2) comfort loss", "model4_comfort", "model3_map_features", "S", "C_lon"),
+    ("(3) adversarial loss", "model5_human_like", "model4_comfort", "S", "H"),
+)
+MODELS = (
+    "model1_camera",
+    "model2_route_map",
+    "model3_map_features",
+    "model4_comfort",
+    "model5_human_like",
+)
+
+
+def _load_predictions(reports: dict[int, Path], runs: tuple[str, ...]) -> pd.DataFrame:
+    """Every seed's predictions of ``runs`` on the rows all of them share, sorted."""
+    frames = None
+    for seed, rep in reports.items():
+        for r in runs:
+            df = pd.read_parquet(rep / "predictions" / f"{r}.parquet")
+            key = ["drive_id", "ts"]
+            cols = {c: f"{c}|{seed}|{r}" for c in ("steering_pred", "speed_pred")}
+            df = df[key + ["steering_true", "speed_true", *cols]].rename(columns=cols)
+            if frames is None:
+                frames = df
+            else:
+                frames = frames.merge(df.drop(columns=["steering_true", "speed_true"]), on=key)
+    frames["drive_id"] = frames["drive_id"].astype(str)
+    return frames.sort_values(["drive_id", "ts"], ignore_index=True)
+
+
+def _units(df: pd.DataFrame, metric: str, seed: int, run: str) -> tuple:
+    """Per-unit values (rows for A, centre rows of 0.1 s triples for C) and their rows."""
+    col = "steering" if metric in ("A_s", "C_lat") else "speed"
+    pred = df[f"{col}_pred|{seed}|{run}"].to_numpy(float)
+    if metric in ("A_s", "A_v"):
+        return np.abs(pred - df[f"{col}_true"].to_numpy(float)), np.arange(len(df))
+    us = df["ts"].astype("datetime64[us, UTC]").astype("int64").to_numpy()
+    drv = df["drive_id"].to_numpy()
+    step = (np.abs(np.diff(us) - 100_000) <= 20_000) & (drv[1:] == drv[:-1])
+    centre = np.flatnonzero(step[:-1] & step[1:]) + 1
+    d2 = np.abs(pred[centre - 1] - 2 * pred[centre] + pred[centre + 1]) / 0.01
+    return d2, centre
+
+
+def pooled_intervals(reports: dict[int, Path], store: Path) -> pd.DataFrame:
+    """Seed-mean differences b − a with 95 % block-bootstrap intervals over the test set.
+
+    Per unit (row or triple) the difference is averaged over the seeds, then 10 s blocks
+    of one drive are resampled (2000 times, seed 0) as the report does: the interval is
+    the test-set sampling uncertainty of the mean over these seeds (seeds held fixed).
+    ``H`` needs the report's clusters, so it is pooled from the reports' own intervals in
+    :func:`pool` instead.
+    """
+    from mapfeat.evaluate.bootstrap import BlockBootstrap
+    from mapfeat.evaluate.scenarios import scenario_masks
+    from mapfeat.store import open_store
+
+    base = ("baseline_train_mean", "baseline_gbt_map")
+    df = _load_predictions(reports, MODELS + base)
+    us = df["ts"].astype("datetime64[us, UTC]").astype("int64").to_numpy()
+    code = pd.factorize(df["drive_id"])[0].astype(np.int64)
+    t0 = pd.Series(us).groupby(code).transform("min").to_numpy()
+    k = (us - t0) // 10_000_000
+    _, blocks = np.unique(code * (int(k.max()) + 1) + k, return_inverse=True)
+    boot = BlockBootstrap(blocks.ravel(), 2000, 0, 0.95)
+    masks = {"S": None, **scenario_masks(open_store(store), df[["drive_id", "ts"]])}
+    pairs = [(lab, b, a, sub, m) for lab, b, a, sub, m in CLAIMS if m != "H"]
+    for m in MODELS:
+        for bl in base:
+            pairs += [(f"(4) vs {bl}", m, bl, sub, k) for sub, k in (("S", "A_s"), ("S", "A_v"))]
+    rows = []
+    for label, b, a, sub, metric in pairs:
+        seeds = list(reports)
+        va = [_units(df, metric, s, a) for s in seeds]
+        vb = [_units(df, metric, s, b) for s in seeds]
+        rows_ = va[0][1]
+        da = np.mean([v for v, _ in va], axis=0)
+        db = np.mean([v for v, _ in vb], axis=0)
+        iv = boot.difference(da, db, rows_, masks[sub])
+        keep = np.ones(len(rows_), bool) if masks[sub] is None else masks[sub][rows_]
+        rows.append(
+            {
+                "claim": label,
+                "b": b,
+                "a": a,
+                "set": sub,
+                "metric": metric,
+                "a_value": float(da[keep].mean()),
+                "b_value": float(db[keep].mean()),
+                "diff": iv.diff,
+                "ci_lo": iv.lo,
+                "ci_hi": iv.hi,
+                "units": iv.n_units,
+                "blocks": iv.n_blocks,
+            }
+        )
+    return pd.DataFrame(rows)
+
+
+def _reading(lo: float, hi: float) -> str:
+    return "within noise" if lo <= 0 <= hi else ("b lower" if hi < 0 else "b higher")
+
+
+def pooled_md(iv: pd.DataFrame) -> str:
+    """Markdown table of :func:`pooled_intervals`."""
+    lines = [
+        "| claim | b − a | set | metric | a | b | b − a [95 % CI] | reading |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for r in iv.itertuples(index=False):
+        lines.append(
+            f"| {r.claim} | {r.b} − {r.a} | {r.set} | {r.metric} | {r.a_value:.2f} | "
+            f"{r.b_value:.2f} | {r.diff:+.2f} [{r.ci_lo:+.2f}, {r.ci_hi:+.2f}] | "
+            f"{_reading(r.ci_lo, r.ci_hi)} |"
+        )
+    return "\n".join(lines) + "\n"
+
+
 def _md(df: pd.DataFrame) -> str:
     """A markdown table of ``df`` (no optional dependency)."""
     lines = ["| " + " | ".join(map(str, df.columns)) + " |", "|---" * len(df.columns) + "|"]
@@ -333,6 +457,13 @@ def main() -> None:
         s: train_and_evaluate(a.out, sim, graph, store, s, overrides, test_ids) for s in a.seeds
     }
     text = pool(reports)
+    if len(reports) > 1:
+        iv = pooled_intervals(reports, store)
+        iv.to_csv(a.out / "pooled_intervals.csv", index=False)
+        text += (
+            "\nSeed-mean differences (per unit averaged over the seeds), 95 % 10 s "
+            "block-bootstrap intervals over the test set:\n\n" + pooled_md(iv)
+        )
     text += (
         f"\nTest set: town {a.sim_seed + 1}, {a.test_drives} drives x {a.test_minutes:g} min; "
         f"training town {a.sim_seed}, {a.drives - 1} drives x {a.minutes:g} min (+1 val).\n\n"
@@ -344,6 +475,8 @@ def main() -> None:
     if not a.smoke:
         RESULTS.mkdir(parents=True, exist_ok=True)
         (RESULTS / "table1_pooled.md").write_text(text, encoding="utf-8")
+        if len(reports) > 1:
+            shutil.copy(a.out / "pooled_intervals.csv", RESULTS / "table1_pooled_intervals.csv")
     print(text)
 
 
