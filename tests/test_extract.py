@@ -623,20 +623,25 @@ def test_causal_rows_never_see_later_fixes_or_can(corridor):
 
 
 def test_causal_dead_reckons_an_outage_then_waits_for_a_fix(corridor):
-    # no fix from 10 s to 20 s: with CAN the rows go on at the CAN distance for
-    # dead_reckon_max_s (5 s), then stop until the next fix; without odometry the
-    # filter's speed carries the position
+    # no fix from 10 s to 20 s: with CAN the rows go on at the CAN distance through the
+    # outage (up to dead_reckon_can_s); without CAN (or CAN too) for dead_reckon_max_s
+    # (5 s), then none until the next fix; without odometry the filter's speed carries
+    # the position
     g = corridor
     t = np.r_[np.arange(0, 11), np.arange(20, 31)] * 1.0
     ct = np.round(np.arange(0, 301) * 0.1, 10)
     m, route, can = _corridor_drive(g, t, 10 * t, ct, np.full(len(ct), 10.0))
     f = extract_drive(g, m, route, can)
     tt = f["ts"].astype("int64").to_numpy() / 1e6
-    assert not ((tt > 15 + 1e-6) & (tt < 20 - 1e-6)).any()
-    assert np.isclose(tt, 15.0).any() and np.isclose(tt, 20.0).any()
+    assert len(f) == 301
     np.testing.assert_allclose(f["s_m"], 10 * tt, atol=1e-6)
+    short = extract_drive(g, m, route, can, ExtractConfig(dead_reckon_can_s=5.0))
+    ts_ = short["ts"].astype("int64").to_numpy() / 1e6
+    assert not ((ts_ > 15 + 1e-6) & (ts_ < 20 - 1e-6)).any()
+    assert np.isclose(ts_, 15.0).any() and np.isclose(ts_, 20.0).any()
     gps_only = extract_drive(g, m, route, can, ExtractConfig(odometry=False))
     tg = gps_only["ts"].astype("int64").to_numpy() / 1e6
+    assert not ((tg > 15 + 1e-6) & (tg < 20 - 1e-6)).any()
     late = tg >= 5  # after a few fixes the speed is learnt
     assert np.abs(gps_only["s_m"].to_numpy()[late] - 10 * tg[late]).max() < 1.0
     assert (np.diff(gps_only["s_m"].to_numpy()) >= 0).all()
@@ -758,10 +763,9 @@ def test_extract_store_idempotent_with_errors(tmp_path, corridor):
     assert status == {"00000042": "ok", "b": "ok", "bad": "error"}
     assert "999" in next(r["reason"] for r in rows if r["drive_id"] == "bad")
     f = store.read("features", "00000042")
-    # causal (the default): up to the last fix at 30 s, then dead-reckoned while CAN is
-    # fresh (its last sample at 30 s, one second of coverage)
-    assert len(f) == 311 and (f["drive_id"] == "00000042").all()
-    np.testing.assert_allclose(f["s_m"].iloc[::10], 10.0 * np.arange(32), atol=1e-3)
+    # causal (the default): the grid from the first fix to the last, as offline
+    assert len(f) == 301 and (f["drive_id"] == "00000042").all()
+    np.testing.assert_allclose(f["s_m"].iloc[::10], 10.0 * np.arange(31), atol=1e-3)
     assert f["other_roads_heading_deg"].iloc[0] is not None
     man = store.manifest("features", "00000042")
     assert (man["mode"], man["odometry"], man["feature_version"]) == ("causal", True, "features")
@@ -792,8 +796,8 @@ def test_extract_store_idempotent_with_errors(tmp_path, corridor):
     assert "/features/v2_offline/" in str(store.path("features_offline", "00000042"))
     con = open_store(store.root)
     q = "select count(*) from {} where drive_id = '00000042'"
-    assert con.execute(q.format("features")).fetchone()[0] == 311
-    assert con.execute(q.format("samples")).fetchone()[0] == 311
+    assert con.execute(q.format("features")).fetchone()[0] == 301
+    assert con.execute(q.format("samples")).fetchone()[0] == 301
     assert con.execute(q.format("features_offline")).fetchone()[0] == 301
 
 

@@ -5,7 +5,8 @@ after c dropped; the simulated drives have no camera frames, and frames never re
 map features) and the route ahead, which stands for the planned route, is known up to
 the car's position at c (the drive's route cut at the edge the car is on at c). The rows
 at ``t <= c`` from the cut drive must then equal those from the whole drive, for every
-row whose 250 m look-ahead ends before the car's position at c. The causal extraction
+row whose 250 m look-ahead ends before the car's position at c (rows run from the first
+fix to the last one, so up to the cut drive's last fix). The causal extraction
 (the default) passes; the offline extraction (hindsight smoothing, the whole trace
 matched at once) must fail on most rows, which shows the test can see a leak.
 """
@@ -112,8 +113,10 @@ def _compare(g, drive, mode: str, rng) -> tuple[int, int, int]:
         else:
             m_c = match_trace(g, gps_c, can=can_c).matched
         cut = extract_drive(g, m_c, route_c, can_c, cfg)
-        a = _rows_before(whole, c, seg, s_c, cfg.lookahead_m)
-        b = _rows_before(cut, c, seg, s_c, cfg.lookahead_m)
+        # rows run from the first fix to the last one: compare up to the cut's last fix
+        c_rows = min(c, pd.to_datetime(gps_c["ts"], utc=True).max())
+        a = _rows_before(whole, c_rows, seg, s_c, cfg.lookahead_m)
+        b = _rows_before(cut, c_rows, seg, s_c, cfg.lookahead_m)
         both = a.merge(b[["ts"]], on="ts")
         n_missing += len(a) + len(b) - 2 * len(both)
         a = a.set_index("ts").loc[both["ts"]].reset_index()

@@ -220,7 +220,10 @@ def _run_filter(
                 max(float(off_fix[i]), 0.0), R.edge_start[p + 1] - R.edge_start[p]
             )
             cands.append((k, float(z)))
-        alive = st is not None and ti - t_used <= cfg.dead_reckon_max_s and run_fix[i] == run_last
+        horizon = cfg.dead_reckon_max_s
+        if odo is not None and st is not None and odo.covers(np.array([t_used]), np.array([ti]))[0]:
+            horizon = max(horizon, cfg.dead_reckon_can_s)  # CAN carries it through an outage
+        alive = st is not None and ti - t_used <= horizon and run_fix[i] == run_last
         if not alive:
             st = None
         can_ok = odo is not None and bool(odo.covers(np.array([t_state]), np.array([ti]))[0])
@@ -315,7 +318,8 @@ def causal_positions(
        :data:`V_STOP_MPS`), fixes do not move it; after standing for :data:`MIN_STOP_S`
        less than ``stop_snap_m`` past a stop node, it is placed ``stop_gap_m`` before it.
     3. *Grid.* At grid time t, the last fix used at or before t (if at most
-       ``dead_reckon_max_s`` old, and CAN still fresh at t when there is CAN) gives ``s = s_i + (D(t) − D(t_i))`` (CAN distance,
+       ``dead_reckon_max_s`` old, ``dead_reckon_can_s`` where CAN covers ``[t_i, t]``, and CAN
+       still fresh at t when there is CAN) gives ``s = s_i + (D(t) − D(t_i))`` (CAN distance,
        when it covers ``[t_i, t]``) or ``s_i + v_i (t − t_i)``; positions never go back
        (a running maximum, restarted only where the filter restarts or a stop is placed
        before its node).
@@ -353,13 +357,18 @@ def causal_positions(
     ta, ka, sa, va, ga = (np.asarray(x) for x in (tr.t, tr.k, tr.s, tr.v, tr.group))
     i = np.searchsorted(ta, t_grid, side="right") - 1
     ii = np.maximum(i, 0)
-    ok = (i >= 0) & (t_grid - ta[ii] <= config.dead_reckon_max_s + 1e-9)
     dt = np.maximum(t_grid - ta[ii], 0.0)
+    cov = np.zeros(len(t_grid), bool)
+    if odometry is not None:
+        cov = odometry.covers(ta[ii], t_grid)
+    horizon = np.where(
+        cov, max(config.dead_reckon_max_s, config.dead_reckon_can_s), config.dead_reckon_max_s
+    )
+    ok = (i >= 0) & (dt <= horizon + 1e-9)
     if odometry is not None:  # after the logs stop there is nothing to dead-reckon with
         ok &= odometry.fresh(t_grid) | (dt <= odometry.max_gap)
     s = sa[ii] + np.maximum(va[ii], 0.0) * dt
     if odometry is not None:
-        cov = odometry.covers(ta[ii], t_grid)
         s = np.where(cov, sa[ii] + odometry.distance(t_grid) - odometry.distance(ta[ii]), s)
     lens = np.array([R.length for R in routes])
     s = np.clip(s, 0.0, lens[ka[ii]])

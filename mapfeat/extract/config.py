@@ -84,6 +84,9 @@ class ExtractConfig:
     dead_reckon_max_s
         Causal mode: rows are written up to this long after the last fix used; later
         grid times (a GPS outage) have no row until the next fix.
+    dead_reckon_can_s
+        Causal mode: the same where CAN covers the time since that fix (CAN odometry
+        carries the position through a GPS outage).
     grid_step_s
         Step of the time grid in seconds; grid times are multiples of it.
     lookahead_m
@@ -141,6 +144,7 @@ class ExtractConfig:
     accel_sigma_mps2: float = 6.0
     gate_m: float = 15.0
     dead_reckon_max_s: float = 5.0
+    dead_reckon_can_s: float = 60.0
     grid_step_s: float = 0.1
     lookahead_m: float = 250.0
     node_pass_m: float = 0.0
@@ -174,6 +178,7 @@ class ExtractConfig:
             "accel_sigma_mps2",
             "gate_m",
             "dead_reckon_max_s",
+            "dead_reckon_can_s",
             "grid_step_s",
             "lookahead_m",
             "road_heading_probe_m",

@@ -15,6 +15,8 @@ from mapfeat.match.stops import stop_before_nodes, stop_nodes
 
 __all__ = ["extract_drive", "empty_features"]
 
+_NODE_SNAP_M = 10.0  # a fix this close to a node of the route is placed on the route
+
 
 def _ts_us(ts: pd.Series | pd.Index, what: str) -> np.ndarray:
     """Timestamps as int64 microseconds since the epoch (UTC)."""
@@ -219,15 +221,17 @@ def _causal_parts(graph, segs, routes, route_edges, fix, can_tv, step_us, config
     odo = None
     if can_t is not None and len(can_t) >= 2:
         odo = CanOdometry.of((can_t - t0) / 1e6, can_v, config.can_max_gap_s)
+    e_fix, o_fix = _onto_route(graph, routes, m_idx[order], m_off[order])
     stop_s = [R.node_s[stop_nodes(graph, R.node_index)] for R in routes]
-    # grid times from the first fix until the last one used can still dead-reckon to
-    tg = grid_times(t0, int(t_us[-1] + config.dead_reckon_max_s * 1e6), step_us)
+    # grid times from the first fix to the last one, as offline: rows past the drive's last
+    # fix would be dead-reckoned (values from the past only), but no one asked for them
+    tg = grid_times(t0, int(t_us[-1]), step_us)
     k, sg = causal_positions(
         routes,
         stop_s,
         (t_us - t0) / 1e6,
-        m_idx[order],
-        m_off[order],
+        e_fix,
+        o_fix,
         m_seg[order],
         (tg - t0) / 1e6,
         odo,
@@ -241,6 +245,40 @@ def _causal_parts(graph, segs, routes, route_edges, fix, can_tv, step_us, config
             s_n = np.clip(sg[sel], 0.0, R.length)
             parts.append(_frame(graph, route_edges[n], R, tg[sel], s_n, seg, config))
     return parts
+
+
+def _onto_route(graph, routes, e_idx: np.ndarray, off: np.ndarray):
+    """A fix on the reverse of a route edge is put on the route edge at the same point
+    (the lag-0 matcher cannot tell the direction of a car standing still)."""
+    on = np.zeros(len(graph.edge_len_xy), bool)
+    for R in routes:
+        on[R.edges] = True
+    rev = np.asarray(graph.edge_reverse, np.int64)
+    e = np.asarray(e_idx, np.int64).copy()
+    o = np.asarray(off, np.float64).copy()
+    r = rev[np.maximum(e, 0)]
+    flip = (e >= 0) & ~on[np.maximum(e, 0)] & (r >= 0) & on[np.maximum(r, 0)]
+    lens = np.asarray(graph.edge_len_xy, np.float64)
+    o[flip] = lens[e[flip]] - o[flip]
+    e[flip] = r[flip]
+    # a fix near the end of an edge off the route, where a route edge starts (or near the
+    # start, where one ends), is at that node: the lag-0 matcher often keeps the car on
+    # the edge it came from until it is clearly past the node
+    off_route = np.flatnonzero((e >= 0) & ~on[np.maximum(e, 0)])
+    if len(off_route):
+        eu, ev = np.asarray(graph.edge_u, np.int64), np.asarray(graph.edge_v, np.int64)
+        starts, ends = {}, {}
+        for R in routes:
+            for x in R.edges.tolist():
+                starts.setdefault(int(eu[x]), x)
+                ends.setdefault(int(ev[x]), x)
+        for i in off_route.tolist():
+            if lens[e[i]] - o[i] <= _NODE_SNAP_M and int(ev[e[i]]) in starts:
+                e[i], o[i] = starts[int(ev[e[i]])], 0.0
+            elif o[i] <= _NODE_SNAP_M and int(eu[e[i]]) in ends:
+                x = ends[int(eu[e[i]])]
+                e[i], o[i] = x, lens[x]
+    return e, o
 
 
 def _offline_parts(graph, segs, routes, route_edges, fix, can_tv, step_us, config) -> list:
