@@ -10,7 +10,7 @@ column, which ``mapfeat export`` writes).
 The HERE features map onto mapfeat's feature columns (:data:`DRIVE360_FEATURES`); they are
 imported as a *reference* feature version (``reference/drive360.parquet`` in the drive
 folder, ``features/drive360/`` in the store after ``ingest``), never mixed with the
-features mapfeat computes (``features/v1/``). The values are taken as they are: HERE's
+features mapfeat computes (``features/v2/``). The values are taken as they are: HERE's
 definitions (sign of headings, curvature estimate) may differ from mapfeat's.
 """
 

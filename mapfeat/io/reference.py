@@ -4,7 +4,7 @@ A drive folder of the ingest layout may hold ``reference/<name>.parquet`` (``map
 import drive360`` writes ``reference/drive360.parquet``): per-step features computed by
 someone else, under mapfeat's feature column names. ``ingest`` copies each into the store
 as its own feature version, ``STORE/features/<name>/drive_id=<id>/part-0.parquet``, beside
-mapfeat's ``features/v1/`` and never mixed with it (the ``features`` view reads only
+mapfeat's ``features/v2/`` and never mixed with it (the ``features`` view reads only
 ``v1``). Read one with DuckDB::
 
     SELECT * FROM read_parquet('STORE/features/drive360/*/part-0.parquet')
