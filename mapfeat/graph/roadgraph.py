@@ -9,6 +9,7 @@ the cumulative distance of every vertex along its edge. See ``docs/graph.md`` an
 
 from __future__ import annotations
 
+import functools
 import json
 import math
 import os
@@ -21,6 +22,7 @@ from typing import Any, NamedTuple
 import numpy as np
 
 from mapfeat.errors import EdgesFileError, EmptyGraphError, InputError
+from mapfeat.graph import _nearest
 from mapfeat.graph.config import GraphConfig
 
 __all__ = ["RoadGraph", "Candidates", "local_crs", "FORMAT_VERSION"]
@@ -30,6 +32,23 @@ FORMAT_VERSION = 1
 
 _NODE_TAGS = ("traffic_signals", "crossing", "give_way", "stop")
 _INT32_MAX = np.iinfo(np.int32).max
+
+
+#: Cells of a grid up to which the compiled query looks its cells up in a dense table
+#: (8 bytes a cell) instead of a binary search of the occupied ones.
+_DENSE_MAX_CELLS = 1 << 23
+
+
+def _dense_starts(grid: dict[str, Any]) -> np.ndarray:
+    """First entry of every cell ``key`` in ``grid``, and the end (``n_cells + 1``
+    values; empty where the grid has more than ``_DENSE_MAX_CELLS`` cells)."""
+    n_cells = int(grid["nx"]) * int(grid["ny"])
+    if n_cells > _DENSE_MAX_CELLS:
+        return np.empty(0, np.int64)
+    starts = grid["starts"]
+    count = np.zeros(n_cells, np.int64)
+    count[grid["keys"]] = np.diff(starts)
+    return np.concatenate([[0], np.cumsum(count)]).astype(np.int64)
 
 
 class Candidates(NamedTuple):
@@ -1136,6 +1155,10 @@ class RoadGraph:
         rmax = float(r[ok].max()) if ok.any() else 0.0
         cell = float(2 ** max(4, math.ceil(math.log2(max(rmax / 2, 1.0)))))
         grid = self._grid(cell)
+        fast = _nearest.use(n)
+        if fast is not None:
+            c = self._query_compiled(fast, grid, x, y, r, ok, k)
+            return c if c.point.size else empty
         per_point = (2 * rmax / cell + 2) ** 2 * max(
             1.0, grid["edge"].size / max(1, grid["keys"].size)
         )
@@ -1151,6 +1174,37 @@ class RoadGraph:
         return Candidates(
             *(np.concatenate([getattr(p, f) for p in parts]) for f in Candidates._fields)
         )
+
+    def _cell_ranges(self, grid, x, y, r, ok):
+        """The grid cells (inclusive index ranges) each point's search square overlaps."""
+        cell, x0, y0 = grid["cell"], grid["x0"], grid["y0"]
+        nx_total, ny_total = grid["nx"], grid["ny"]
+        x = np.where(ok, x, 0.0)
+        y = np.where(ok, y, 0.0)
+        r = np.where(ok, r, 0.0)
+        ix0 = np.clip(np.floor((x - r - x0) / cell), -1, nx_total).astype(np.int64)
+        ix1 = np.clip(np.floor((x + r - x0) / cell), -1, nx_total).astype(np.int64)
+        iy0 = np.clip(np.floor((y - r - y0) / cell), -1, ny_total).astype(np.int64)
+        iy1 = np.clip(np.floor((y + r - y0) / cell), -1, ny_total).astype(np.int64)
+        return x, y, r, ix0, ix1, iy0, iy1
+
+    def _query_compiled(self, fast, grid, x, y, r, ok, k) -> Candidates:
+        """All points at once in the compiled loop (:mod:`mapfeat.graph._nearest`)."""
+        x, y, r, ix0, ix1, iy0, iy1 = self._cell_ranges(grid, x, y, r, ok)
+        if "seg64" not in grid:  # the compiled loop's index types, once per grid
+            grid["seg64"] = grid["seg"].astype(np.int64)
+            grid["keys64"] = np.ascontiguousarray(grid["keys"], dtype=np.int64)
+            grid["dense"] = _dense_starts(grid)
+        f8 = functools.partial(np.ascontiguousarray, dtype=np.float64)
+        i4 = functools.partial(np.ascontiguousarray, dtype=np.int32)
+        out = fast(
+            f8(x), f8(y), f8(r), np.ascontiguousarray(ok, dtype=np.bool_),
+            ix0, ix1, iy0, iy1, int(grid["ny"]), grid["keys64"], grid["starts"], grid["dense"],
+            grid["seg64"], i4(grid["edge"]), f8(self.geom_xy), f8(self.geom_cum),
+            i4(self.edge_reverse), f8(self.edge_len_xy),
+            -1 if k is None else int(k), int(self.n_edges),
+        )  # fmt: skip
+        return Candidates(*out)
 
     def _query_chunk(self, grid, x, y, r, ok, k) -> Candidates | None:
         cell, x0, y0 = grid["cell"], grid["x0"], grid["y0"]
