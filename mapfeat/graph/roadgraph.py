@@ -1133,7 +1133,9 @@ class RoadGraph:
         Segments are bucketed in a uniform grid whose cell is the power of two at or
         above half the largest radius (built once per cell size and cached); each point
         visits the cells its search square overlaps and projects onto their segments
-        exactly, in numpy, in chunks of points.
+        exactly. The query runs in a compiled loop (:mod:`mapfeat.graph._nearest`, with
+        numba: once loaded, or from 2000 points) or in numpy in chunks of points; the
+        two give the same rows to the bit, ties included.
         """
         x = np.atleast_1d(np.asarray(x, dtype=np.float64)).ravel()
         y = np.atleast_1d(np.asarray(y, dtype=np.float64)).ravel()
