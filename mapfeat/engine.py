@@ -19,7 +19,7 @@ from typing import Any
 
 from mapfeat.errors import EngineError
 
-__all__ = ["run_drives", "default_workers", "MAX_RETRIES"]
+__all__ = ["run_drives", "require_engine", "default_workers", "MAX_RETRIES"]
 
 #: Times a drive whose worker process died is run again before it becomes an error row
 #: (both engines).
@@ -90,12 +90,9 @@ def run_drives(
     from tqdm import tqdm
 
     drive_ids = list(drive_ids)
-    if engine not in ("local", "ray"):
-        raise EngineError(f"unknown engine {engine!r}; use 'local' or 'ray'")
+    require_engine(engine)  # say how to install Ray even when there is nothing to do
     if workers is not None and int(workers) < 1:
         raise EngineError(f"--workers must be >= 1, got {workers}")
-    if engine == "ray":
-        _require_ray()  # say how to install it even when there is nothing to do
     if not drive_ids:
         return []
     if engine == "ray":
@@ -160,6 +157,25 @@ def _pool_round(task, drive_ids, make_state, workers, rows, bar) -> list[str]:
                 rows[d] = {"drive_id": d, "status": "error", "reason": f"worker failed: {exc}"}
             bar.update()
     return [d for d in drive_ids if d in set(lost)]
+
+
+def require_engine(engine: str) -> None:
+    """Check that ``engine`` is known and can run here, before any work starts.
+
+    Parameters
+    ----------
+    engine
+        ``"local"`` or ``"ray"``.
+
+    Raises
+    ------
+    EngineError
+        An unknown engine, or ``"ray"`` without Ray installed (the message says how).
+    """
+    if engine not in ("local", "ray"):
+        raise EngineError(f"unknown engine {engine!r}; use 'local' or 'ray'")
+    if engine == "ray":
+        _require_ray()
 
 
 def _require_ray() -> None:

@@ -295,7 +295,13 @@ def test_match_never_overwrites_a_user_matched_parquet(tmp_path, capsys):
     (mine / "matched.parquet").unlink()
     for _ in range(2):
         assert main(["match", "--graph", str(gdir), "--gps", str(csv), "--out", str(mine)]) == 0
-    assert sorted(os.listdir(mine)) == [od.MARKER, "matched.parquet", "notes.txt", "route.parquet"]
+    assert sorted(os.listdir(mine)) == [
+        od.MARKER,
+        "lineage.json",
+        "matched.parquet",
+        "notes.txt",
+        "route.parquet",
+    ]
     assert (mine / "notes.txt").read_text() == "precious"
     # a graph folder is not a match output
     capsys.readouterr()

@@ -310,9 +310,10 @@ def extract_store(
     InputError
         If the graph folder is not a graph or a requested drive has no matched data.
     """
-    from mapfeat.engine import run_drives
+    from mapfeat.engine import require_engine, run_drives
     from mapfeat.store import Store
 
+    require_engine(engine)  # before the fleet speeds: a missing Ray is said first, alone
     store = Store(store_root)
     if not store.exists():
         raise InputError(f"{store_root}: store not found")
