@@ -20,6 +20,7 @@ def quick_demo(tmp_path_factory):
     return out
 
 
+@pytest.mark.slow
 def test_demo_quick_writes_the_report(quick_demo, capsys):
     report = quick_demo / "report"
     for name in ("report.md", "metrics.csv", "qualitative.png"):
@@ -33,6 +34,7 @@ def test_demo_quick_writes_the_report(quick_demo, capsys):
     assert "## PID baseline" in text and "## Error diagnosis" in text
 
 
+@pytest.mark.slow
 def test_demo_report_numbers_are_in_metrics_csv(quick_demo):
     report = quick_demo / "report"
     text = (report / "report.md").read_text()

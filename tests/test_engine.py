@@ -56,6 +56,7 @@ def test_bad_engine_and_workers():
         run_drives(task, DRIVES, make_state, workers=0)
 
 
+@pytest.mark.slow
 def test_ray_matches_local():
     ray = pytest.importorskip("ray", reason="Ray is the optional extra mapfeat[ray]")
     local = run_drives(task, DRIVES, make_state, workers=1)

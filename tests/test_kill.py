@@ -119,6 +119,7 @@ def stores(tmp_path_factory) -> dict:
     return {"root": root, "graph": graph, "base": base, "clean": clean, "durations": durations}
 
 
+@pytest.mark.slow
 def test_killed_jobs_rerun_to_the_clean_store(stores):
     rng = random.Random(SEED)
     store = stores["root"] / "killed"

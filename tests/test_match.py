@@ -184,6 +184,7 @@ def test_compiled_hmm_loops_give_the_numpy_loops_results(monkeypatch):
     np.testing.assert_allclose(out["numpy"][2], out["compiled"][2], rtol=1e-9, atol=1e-12)
 
 
+@pytest.mark.slow
 def test_compiled_hmm_loops_without_a_writable_cache(monkeypatch):
     # numba raises at decoration when no cache location is writable: compile in memory
     numba = pytest.importorskip("numba")

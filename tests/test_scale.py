@@ -278,6 +278,7 @@ def _cli_on_cluster(verb: str, base: dict, store: Path, address: str) -> str:
     return proc.stderr
 
 
+@pytest.mark.slow
 def test_ray_same_bytes_as_local_and_ray_address(base, local1, ray_cluster):
     store = _copy_store(base, "ray")
     # both verbs through the CLI in other processes, joining this cluster by --ray-address
@@ -289,6 +290,7 @@ def test_ray_same_bytes_as_local_and_ray_address(base, local1, ray_cluster):
     assert _partition_files(store) == _partition_files(local1)
 
 
+@pytest.mark.slow
 def test_ray_killed_worker_retried_complete_nothing_duplicated(base, local1, ray_cluster, tmp_path):
     store = _copy_store(base, "ray_kill")
     die = {"drive_001": "before", "drive_004": "after"}
@@ -318,6 +320,7 @@ def test_ray_killed_worker_retried_complete_nothing_duplicated(base, local1, ray
     assert [r["status"] for r in again] == ["skipped"] * N_DRIVES
 
 
+@pytest.mark.slow
 def test_ray_drive_that_always_kills_its_worker_becomes_error(base, ray_cluster, tmp_path):
     from mapfeat._ray import MAX_RETRIES
 
