@@ -141,17 +141,21 @@ def test_gpx_issue70_matches_file(shared_data):
     assert (df["ts"].diff().dropna() == pd.Timedelta(minutes=1)).all()
 
 
-@pytest.mark.parametrize(
-    "name",
-    [
-        "no_trkpt.gpx",
-        "no_trk.gpx",
-        "no_trkseg.gpx",
-        "com__graphhopper__matching__http__test-only-wpt.gpx",
-    ],
-)
-def test_gpx_without_track_points(shared_data, name):
-    path = shared_data / "graphhopper" / name
+_GPX = '<gpx xmlns="http://www.topografix.com/GPX/1/1" creator="test" version="1.1">\n{}</gpx>'
+# GPX files without a track point, in the shapes real exporters write
+NO_TRACK_POINTS = {
+    "no_trkpt.gpx": "  <trk>\n    <trkseg>\n    </trkseg>\n  </trk>\n",
+    "no_trk.gpx": "",
+    "no_trkseg.gpx": "  <trk>\n    <name>t</name>\n  </trk>\n",
+    "only-wpt.gpx": '  <wpt lat="51.5" lon="12.3"><name>a</name></wpt>\n'
+    '  <wpt lat="51.6" lon="12.4"><name>b</name></wpt>\n',
+}
+
+
+@pytest.mark.parametrize("name", sorted(NO_TRACK_POINTS))
+def test_gpx_without_track_points(tmp_path, name):
+    path = tmp_path / name
+    path.write_text(_GPX.format(NO_TRACK_POINTS[name]))
     with pytest.raises(TraceFileError, match=re.escape(name) + ".*no track points"):
         read_gps(path)
 
