@@ -866,6 +866,30 @@ def test_cli_extract(tmp_path, corridor, capsys):
     assert rc == 2 and "has no matched data" in capsys.readouterr().err
 
 
+def test_cli_extract_config_file_sets_fields_and_reaches_the_lineage(tmp_path, corridor, capsys):
+    from mapfeat.cli import main
+
+    store, gdir = _store_with_drives(tmp_path, corridor)
+    argv = ["extract", "--graph", str(gdir), "--store", str(store.root), "--workers", "1"]
+    toml = tmp_path / "extract.toml"
+    toml.write_text('mode = "offline"\nlookahead_m = 120.0\nodometry = false\n')
+    assert main([*argv, "--drives", "b", "--config", str(toml)]) == 0
+    man = store.manifest("features_offline", "b")
+    assert man["mode"] == "offline" and man["odometry"] is False
+    assert man["inputs"]["params"]["lookahead_m"] == 120.0
+    # a flag given on the command line wins over the file
+    assert main([*argv, "--drives", "b", "--config", str(toml), "--mode", "causal"]) == 0
+    assert store.manifest("features", "b")["inputs"]["params"]["lookahead_m"] == 120.0
+    capsys.readouterr()
+    toml.write_text("lookahead = 120.0\n")
+    assert main([*argv, "--config", str(toml)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "unknown setting(s) lookahead" in err[0] and str(toml) in err[0]
+    toml.write_text("lookahead_m = -1\n")
+    assert main([*argv, "--config", str(toml)]) == 2
+    assert "lookahead_m must be a positive number" in capsys.readouterr().err
+
+
 # ------------------------------------------------------------------------- real data
 def _walk(g, length_m, rng):
     """A random walk along the graph's edges, no U-turns except at dead ends."""

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import dataclasses
 import os
 import sys
 
@@ -31,9 +32,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--store", required=True, metavar="STORE", help="feature store")
     add_batch_arguments(parser, redo="recompute drives that are current")
     parser.add_argument(
+        "--config",
+        metavar="FILE",
+        default=None,
+        help="extract.toml: any ExtractConfig field as `name = value` (recorded in the "
+        "features' lineage); --mode, --odometry and --free-flow given here override it",
+    )
+    parser.add_argument(
         "--mode",
         choices=("causal", "offline"),
-        default="causal",
+        default=None,
         help="causal (default): point-in-time features, a row at t from the logs up to t "
         "(the 'features' table); offline: positions smoothed with the whole drive (the "
         "'features_offline' table)",
@@ -41,13 +49,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--odometry",
         choices=("on", "off"),
-        default="on",
+        default=None,
         help="use CAN speed for the position between fixes (default on)",
     )
     parser.add_argument(
         "--free-flow",
         choices=("geometry", "fleet"),
-        default="fleet",
+        default=None,
         help="free-flow speed: the median speed of the store's other drives per edge "
         "(leave-one-out; road geometry where they have too few samples; the default), or "
         "road geometry and the limit everywhere",
@@ -89,7 +97,11 @@ def run(args: argparse.Namespace) -> int:
     from mapfeat.extract.store_job import _check, extract_store, feature_table
 
     drives = batch_drives(args)
-    config = ExtractConfig(mode=args.mode, odometry=args.odometry == "on", free_flow=args.free_flow)
+    config = ExtractConfig.from_toml(args.config) if args.config else ExtractConfig()
+    given = {"mode": args.mode, "free_flow": args.free_flow}
+    if args.odometry is not None:
+        given["odometry"] = args.odometry == "on"
+    config = dataclasses.replace(config, **{k: v for k, v in given.items() if v is not None})
     with _ray_address(args.ray_address):
         rows = extract_store(
             args.store,

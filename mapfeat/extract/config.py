@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass, fields
 
 from mapfeat.errors import ConfigError
@@ -232,3 +233,42 @@ class ExtractConfig:
             Field name to value.
         """
         return {f.name: getattr(self, f.name) for f in fields(self)}
+
+    @classmethod
+    def from_toml(cls, path: str | os.PathLike[str]) -> ExtractConfig:
+        """Read a configuration from a TOML file of ``field = value`` lines.
+
+        Parameters
+        ----------
+        path
+            The file; fields it leaves out keep their defaults.
+
+        Returns
+        -------
+        ExtractConfig
+            The configuration.
+
+        Raises
+        ------
+        ConfigError
+            If the file is missing, not TOML, names an unknown field or sets a bad value.
+        """
+        import tomllib
+
+        try:
+            with open(path, "rb") as fh:
+                data = tomllib.load(fh)
+        except OSError as exc:
+            raise ConfigError(f"{path}: {exc.strerror or exc}") from None
+        except tomllib.TOMLDecodeError as exc:
+            raise ConfigError(f"{path}: not TOML: {exc}") from None
+        known = {f.name for f in fields(cls)}
+        unknown = sorted(set(data) - known)
+        if unknown:
+            raise ConfigError(
+                f"{path}: unknown setting(s) {', '.join(unknown)} (known: {', '.join(sorted(known))})"
+            )
+        try:
+            return cls(**data)
+        except ConfigError as exc:
+            raise ConfigError(f"{path}: {exc}") from None
