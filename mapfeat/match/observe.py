@@ -27,6 +27,7 @@ from mapfeat.match.odometry import (
 )
 
 __all__ = [
+    "trace_times",
     "Fixes",
     "Candidates",
     "Steps",
@@ -224,6 +225,36 @@ def to_datetime(col: pd.Series) -> pd.Series:
     return ts.dt.as_unit("us").reset_index(drop=True)
 
 
+def trace_times(trace: pd.DataFrame) -> tuple[pd.Series, np.ndarray]:
+    """Check that ``trace`` is a DataFrame with ``ts``, ``lat``, ``lon``; its fix times.
+
+    Parameters
+    ----------
+    trace
+        The GPS trace.
+
+    Returns
+    -------
+    ts : pandas.Series
+        The ``ts`` column as UTC datetimes (NaT where unreadable).
+    ts_us : numpy.ndarray
+        The same as int64 microseconds since the epoch.
+
+    Raises
+    ------
+    InputError
+        If ``trace`` is not a DataFrame or lacks ``ts``, ``lat`` or ``lon``.
+    """
+    if not isinstance(trace, pd.DataFrame):
+        raise InputError(f"trace must be a pandas DataFrame, got {type(trace).__name__}")
+    missing = [c for c in ("ts", "lat", "lon") if c not in trace.columns]
+    if missing:
+        raise InputError(f"trace lacks column(s) {', '.join(missing)} (needs ts, lat, lon)")
+    ts = to_datetime(trace["ts"])
+    ts_us = ts.dt.tz_localize(None).to_numpy(dtype="datetime64[us]").view(np.int64).copy()
+    return ts, ts_us
+
+
 def _numeric(trace: pd.DataFrame, name: str) -> np.ndarray | None:
     if name not in trace.columns:
         return None
@@ -252,13 +283,7 @@ def read_fixes(graph, trace: pd.DataFrame, cfg) -> Fixes:
     InputError
         If ``trace`` is not a DataFrame or lacks ``ts``, ``lat`` or ``lon``.
     """
-    if not isinstance(trace, pd.DataFrame):
-        raise InputError(f"trace must be a pandas DataFrame, got {type(trace).__name__}")
-    missing = [c for c in ("ts", "lat", "lon") if c not in trace.columns]
-    if missing:
-        raise InputError(f"trace lacks column(s) {', '.join(missing)} (needs ts, lat, lon)")
-    ts = to_datetime(trace["ts"])
-    ts_us = ts.dt.tz_localize(None).to_numpy(dtype="datetime64[us]").view(np.int64).copy()
+    ts, ts_us = trace_times(trace)
     lat, lon = _numeric(trace, "lat"), _numeric(trace, "lon")
     acc, spd = _numeric(trace, "accuracy_m"), _numeric(trace, "speed_kmh")
     valid = (

@@ -38,7 +38,7 @@ import pandas as pd
 
 from mapfeat.errors import InputError
 from mapfeat.match.config import MATCHED_COLUMNS, MatchConfig
-from mapfeat.match.observe import fix_spikes, to_datetime
+from mapfeat.match.observe import fix_spikes, trace_times
 from mapfeat.match.place import _side_probability
 from mapfeat.match.trace import Matcher
 
@@ -950,13 +950,7 @@ def match_stream(
     InputError
         If ``trace`` is not a DataFrame or lacks ``ts``, ``lat`` or ``lon``.
     """
-    if not isinstance(trace, pd.DataFrame):
-        raise InputError(f"trace must be a pandas DataFrame, got {type(trace).__name__}")
-    missing = [c for c in ("ts", "lat", "lon") if c not in trace.columns]
-    if missing:
-        raise InputError(f"trace lacks column(s) {', '.join(missing)} (needs ts, lat, lon)")
-    ts = to_datetime(trace["ts"])
-    ts_us = ts.dt.tz_localize(None).to_numpy(dtype="datetime64[us]").view(np.int64).copy()
+    ts, ts_us = trace_times(trace)
     n = len(trace)
     lat = pd.to_numeric(trace["lat"], errors="coerce").to_numpy(np.float64, na_value=np.nan)
     lon = pd.to_numeric(trace["lon"], errors="coerce").to_numpy(np.float64, na_value=np.nan)

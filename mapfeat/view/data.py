@@ -17,6 +17,7 @@ import numpy as np
 import pandas as pd
 
 from mapfeat.errors import InputError
+from mapfeat.extract.config import FEATURE_COLUMNS  # the 15 map features, in table order
 from mapfeat.extract.route import build_route
 from mapfeat.view.config import ViewConfig
 
@@ -29,25 +30,6 @@ __all__ = [
     "select_frames",
     "store_summary",
 ]
-
-#: The 15 map features shown on a page, in the store's column order.
-FEATURE_COLUMNS: tuple[str, ...] = (
-    "dist_intersection_m",
-    "dist_traffic_light_m",
-    "dist_pedestrian_crossing_m",
-    "dist_yield_sign_m",
-    "speed_limit_kmh",
-    "free_flow_speed_kmh",
-    "curvature_1pm",
-    "turn_number",
-    "our_road_heading_deg",
-    "other_roads_heading_deg",
-    "future_heading_1m_deg",
-    "future_heading_5m_deg",
-    "future_heading_10m_deg",
-    "future_heading_20m_deg",
-    "future_heading_50m_deg",
-)
 
 
 @dataclass(frozen=True)
